@@ -1,0 +1,238 @@
+"""A scene: shapes + materials + walls + the effects it needs, split into a static part (the
+trace-time configuration, hashable) and traced parameters (arrays, differentiable).
+
+Only the effects a scene declares are traced into its step (see :class:`Effects`), like
+MuJoCo MJX's disable flags: a single-particle drop has no particle-particle machinery.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import materials as mat
+from .contact import ContactLaw
+from .shapes import ShapeTable, ShapeTemplate, build_shape_table
+from .walls import Wall, WallTable, build_wall_table
+
+__all__ = ["Effects", "StepConfig", "SceneParams", "Scene", "critical_time_step"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Effects:
+    """Which physics the step contains (static: each False removes a stage at trace time)."""
+
+    gravity: bool = True
+    walls: bool = True
+    particle_contact: bool = False
+    friction: bool = True
+    rolling_friction: bool = False
+    rotation: bool = True
+    breakage: bool = False
+    sensors: bool = True
+
+
+@dataclasses.dataclass(frozen=True)
+class StepConfig:
+    """Everything the step needs at trace time (hashable, so it can be a jit static arg)."""
+
+    effects: Effects
+    law: ContactLaw
+    dt: float
+    has_spheres: bool
+    has_polyhedra: bool
+    n_planes: int
+    n_patches: int
+    domain_lower: tuple | None = None
+    domain_upper: tuple | None = None
+    breakage: object | None = None      # jaxbreak.breakage.BreakageConfig (static part)
+    neighbors: object | None = None     # static neighbour-list config (particle contact)
+
+    @property
+    def n_walls(self) -> int:
+        return self.n_planes + self.n_patches
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class SceneParams:
+    """Traced parameters of a scene."""
+
+    shapes: ShapeTable
+    pairs: mat.PairTable
+    walls: WallTable | None
+    gravity: jax.Array
+    breakage: object | None = None
+
+
+def critical_time_step(law: str, *, stiffness=None, restitution=None, mass=None, radius=None,
+                       density=None, shear_modulus=None, poisson_ratio=None) -> float:
+    """Critical time step [s] of the stiffest/lightest contact.
+
+    Hooke: Δt_crit = (2/ω₀)(√(1+ζ²) − ζ), ω₀ = √(k/m*) — the stability limit of the
+    damped oscillator under leapfrog.  Hertz: the Rayleigh step
+    Δt_R = π R √(ρ/G) / (0.1631 ν + 0.8766).
+    """
+    if law == "hooke":
+        omega = math.sqrt(stiffness / mass)
+        zeta = float(mat.damping_ratio_from_restitution(np.float64(restitution)))
+        return 2.0 / omega * (math.sqrt(1 + zeta * zeta) - zeta)
+    return math.pi * radius * math.sqrt(density / shear_modulus) / (0.1631 * poisson_ratio + 0.8766)
+
+
+#: Fractions of the critical step above which a time step is refused (override with
+#: ``allow_large_dt=True``).  0.2 of the Hooke stability limit gives >= ~10 steps per
+#: contact for the stiffest, lightest pair; 0.3 of the Rayleigh step is the usual Hertz rule.
+HOOKE_DT_FRACTION = 0.2
+RAYLEIGH_DT_FRACTION = 0.3
+
+
+@dataclasses.dataclass
+class Scene:
+    """A complete scene description (host side).
+
+    Attributes:
+      shapes: shape templates (ids index this list; a breakage library appends fragments).
+      materials: materials (ids index this list).
+      interactions: parameters per material-name pair.
+      walls: list of :class:`~jaxbreak.walls.Wall`.
+      effects: :class:`Effects`.
+      law: "hooke" or "hertz";  tension: Hooke dashpot may pull (see materials).
+      stiffness: default Hooke k_n [N/m] for interactions without their own.
+      dt: time step [s];  gravity: (3,) [m/s^2].
+      domain: optional (lower, upper) box; a particle leaving it is an error (ESCAPED).
+      allow_large_dt: skip the critical-time-step refusal.
+    """
+
+    shapes: Sequence[ShapeTemplate]
+    materials: Sequence[mat.Material]
+    interactions: Mapping[tuple[str, str], mat.Interaction]
+    walls: Sequence[Wall] = ()
+    effects: Effects = Effects()
+    law: str = "hooke"
+    tension: bool = True
+    stiffness: float | None = None
+    dt: float = 5e-6
+    gravity: tuple = (0.0, 0.0, -9.81)
+    domain: tuple | None = None
+    allow_large_dt: bool = False
+    dtype: str = "float32"
+    class_names: Sequence[str] = ()
+    breakage: object | None = None      # jaxbreak.breakage.BreakageSetup
+    neighbor_skin: float | None = None
+
+    def __post_init__(self):
+        if not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"dt must be a positive number of seconds, got {self.dt!r}")
+        if self.dtype not in ("float32", "float64"):
+            raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
+        if self.dtype == "float64" and not jax.config.jax_enable_x64:
+            jax.config.update("jax_enable_x64", True)
+        for w in self.walls:
+            if not (0 <= w.material < len(self.materials)):
+                raise ValueError(f"wall {w.name!r} has material id {w.material}, expected 0..{len(self.materials) - 1}")
+        if self.effects.breakage and self.breakage is None:
+            raise ValueError("effects.breakage is set but the scene has no breakage setup")
+        self.pairs = mat.build_pair_table(self.materials, self.interactions, law=self.law, tension=self.tension,
+                                          stiffness=self.stiffness, dtype=self.dtype)
+        self._check_time_step()
+
+    # ------------------------------------------------------------------ validation
+    def _used_pairs(self):
+        """(particle material, other material, min effective mass, min radius) per used pair."""
+        shapes = self.all_shapes
+        vmin = min(s.volume for s in shapes)
+        rmin = min(s.radius for s in shapes)
+        wall_mats = sorted({w.material for w in self.walls}) if self.effects.walls else []
+        used = []
+        for pm in self.particle_materials:
+            m = self.materials[pm].density * vmin
+            for wm in wall_mats:
+                used.append((pm, wm, m, rmin))
+            if self.effects.particle_contact:
+                for pm2 in self.particle_materials:
+                    m2 = self.materials[pm2].density * vmin
+                    used.append((pm, pm2, m * m2 / (m + m2), rmin))
+        return used
+
+    @property
+    def particle_materials(self):
+        wall_mats = {w.material for w in self.walls}
+        return [i for i in range(len(self.materials)) if i not in wall_mats] or [0]
+
+    @property
+    def all_shapes(self) -> list:
+        extra = list(self.breakage.fragment_shapes) if self.breakage is not None else []
+        return list(self.shapes) + extra
+
+    def critical_time_step(self) -> float:
+        """Smallest critical step over the pairs the scene can produce [s]."""
+        best = math.inf
+        for a, b, m_eff, rmin in self._used_pairs():
+            ia, ib = self.materials[a], self.materials[b]
+            if not mat.pair_defined(self.materials, self.interactions, a, b):
+                raise ValueError(f"no interaction parameters for materials {ia.name!r}-{ib.name!r}")
+            if self.law == "hooke":
+                dt = critical_time_step("hooke", stiffness=float(self.pairs.stiffness[a, b]),
+                                        restitution=float(self.pairs.restitution[a, b]), mass=m_eff)
+                dt *= HOOKE_DT_FRACTION
+            else:
+                soft = min((ia, ib), key=lambda x: x.shear_modulus / x.density)
+                dt = RAYLEIGH_DT_FRACTION * critical_time_step(
+                    "hertz", radius=rmin, density=soft.density, shear_modulus=soft.shear_modulus,
+                    poisson_ratio=soft.poisson_ratio)
+            best = min(best, dt)
+        return best
+
+    def _check_time_step(self):
+        limit = self.critical_time_step()
+        if self.dt > limit and not self.allow_large_dt:
+            frac = HOOKE_DT_FRACTION if self.law == "hooke" else RAYLEIGH_DT_FRACTION
+            raise ValueError(
+                f"dt = {self.dt:.3g} s is above {frac} x the critical time step ({limit:.3g} s allowed) for the "
+                f"stiffest/lightest contact; lower dt or pass allow_large_dt=True")
+
+    # ------------------------------------------------------------------ device side
+    def step_config(self, neighbors=None) -> StepConfig:
+        shapes = self.all_shapes
+        lo, hi = (None, None) if self.domain is None else (tuple(map(float, self.domain[0])),
+                                                            tuple(map(float, self.domain[1])))
+        e = self.effects
+        return StepConfig(
+            effects=e,
+            law=ContactLaw(self.law, self.tension, friction=e.friction, rolling=e.rolling_friction),
+            dt=float(self.dt),
+            has_spheres=any(s.is_sphere for s in shapes),
+            has_polyhedra=any(not s.is_sphere for s in shapes),
+            n_planes=sum(w.kind == "plane" for w in self.walls) if e.walls else 0,
+            n_patches=sum(w.kind == "mesh" for w in self.walls) if e.walls else 0,
+            domain_lower=lo, domain_upper=hi,
+            breakage=self.breakage.config if (e.breakage and self.breakage is not None) else None,
+            neighbors=neighbors,
+        )
+
+    def params(self) -> SceneParams:
+        shapes = build_shape_table(self.all_shapes, dtype=self.dtype, class_names=self.class_names)
+        if self.effects.particle_contact and any(not s.is_sphere for s in self.all_shapes):
+            from .narrowphase_support import attach_features
+            shapes = attach_features(shapes, self.all_shapes, dtype=self.dtype)
+        walls = build_wall_table(self.walls, dtype=self.dtype) if (self.effects.walls and self.walls) else None
+        brk = self.breakage.tables(self.dtype) if (self.effects.breakage and self.breakage is not None) else None
+        return SceneParams(shapes=shapes, pairs=self.pairs, walls=walls,
+                           gravity=jnp.asarray(self.gravity, self.dtype), breakage=brk)
+
+    def make_state(self, *, capacity, position, shape_id=0, material_id=None, seed=0, **kwargs):
+        """A :class:`~jaxbreak.state.ParticleState` for this scene (see :func:`make_state`)."""
+        from .state import make_state
+
+        if material_id is None:
+            material_id = self.particle_materials[0]
+        return make_state(capacity=capacity, shapes=self.all_shapes,
+                          densities=[m.density for m in self.materials], position=position,
+                          shape_id=shape_id, material_id=material_id,
+                          n_walls=len(self.walls) if self.effects.walls else 0,
+                          seed=seed, dtype=self.dtype, **kwargs)

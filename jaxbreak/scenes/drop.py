@@ -1,0 +1,208 @@
+"""Single-particle drop test: one particle hits a steel plate (z = 0) at a given velocity.
+
+This is the paper's §3.2 impact simulation: run it for many random orientations (one vmapped
+batch) and take the median maximum compressive force to get the force-velocity correlation
+maxCF = a·v (Eq. 2).  The summary carries everything needed to check the result by hand.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import materials as mat
+from .. import quaternion as quat
+from ..scene import Effects, Scene
+from ..shapes import ShapeTemplate, from_mesh, sphere, uv_sphere
+from ..simulate import run_steps
+from ..walls import plane
+
+__all__ = ["DropOptions", "drop_scene", "run_drop", "drop_record", "analytic_hooke", "analytic_hertz_peak"]
+
+
+@dataclasses.dataclass(frozen=True)
+class DropOptions:
+    """Options of a drop test (SI units)."""
+
+    shape: str = "sphere"              # sphere | uvsphere | path to a mesh file
+    diameter: float = 0.040
+    density: float = 1455.0
+    resolution: int = 18
+    velocity: float = 5.0
+    contact: str = "hooke"
+    restitution: float = 0.43
+    stiffness: float = 1e7
+    friction: float = 0.839
+    rolling_friction: float = 0.0
+    tension: bool = True
+    dt: float | None = None
+    dtype: str = "float32"
+    orientations: int = 1
+    seed: int = 0
+    gravity: bool = True
+    steps_per_contact: int = 1000
+
+    def __post_init__(self):
+        for name in ("diameter", "density", "velocity", "stiffness"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive number, got {v!r}")
+        if not (0 < self.restitution <= 1):
+            raise ValueError(f"restitution must be in (0, 1], got {self.restitution!r}")
+        if self.friction < 0:
+            raise ValueError(f"friction must be >= 0, got {self.friction!r}")
+        if self.rolling_friction < 0:
+            raise ValueError(f"rolling_friction must be >= 0, got {self.rolling_friction!r}")
+        if self.contact not in ("hooke", "hertz"):
+            raise ValueError(f"contact must be 'hooke' or 'hertz', got {self.contact!r}")
+        if int(self.orientations) != self.orientations or self.orientations < 1:
+            raise ValueError(f"orientations must be a positive integer, got {self.orientations!r}")
+        if self.dt is not None and not (math.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"dt must be a positive number of seconds, got {self.dt!r}")
+        if self.dtype not in ("float32", "float64"):
+            raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
+
+
+def particle_shape(opts: DropOptions) -> ShapeTemplate:
+    if opts.shape == "sphere":
+        return sphere(opts.diameter, name="sphere")
+    if opts.shape == "uvsphere":
+        return uv_sphere(opts.diameter, opts.resolution)
+    return from_mesh(opts.shape)
+
+
+def analytic_hooke(*, stiffness, mass, restitution, velocity):
+    """Exact damped-oscillator figures (dashpot may pull): peak force, contact time, ζ."""
+    zeta = float(mat.damping_ratio_from_restitution(np.float64(restitution)))
+    omega = math.sqrt(stiffness / mass)
+    return {"damping_ratio": zeta,
+            "max_compressive_force_N": velocity * math.sqrt(stiffness * mass) * mat.hooke_peak_force_factor(zeta),
+            "contact_time_s": math.pi / (omega * math.sqrt(1 - zeta * zeta)),
+            "restitution": restitution}
+
+
+def analytic_hertz_peak(*, mass, velocity, radius, youngs_eff):
+    """Johnson's elastic Hertz peak force 1.2827 m*^{3/5} v^{6/5} R*^{1/5} E*^{2/5} [N]."""
+    return 1.2827 * mass**0.6 * velocity**1.2 * radius**0.2 * youngs_eff**0.4
+
+
+def drop_scene(opts: DropOptions, shape: ShapeTemplate | None = None) -> Scene:
+    shape = shape or particle_shape(opts)
+    particle = mat.Material("particle", opts.density, mat.SINTER.poisson_ratio, mat.SINTER.shear_modulus)
+    inter = mat.Interaction(opts.restitution, opts.friction, opts.rolling_friction, stiffness=opts.stiffness)
+    m = shape.mass(opts.density)
+    dt = opts.dt if opts.dt is not None else _auto_dt(opts, shape, m)
+    return Scene(
+        shapes=[shape], materials=[particle, mat.STEEL], interactions={("particle", "steel"): inter},
+        walls=[plane([0, 0, 0], [0, 0, 1], material=1, name="plate")],
+        effects=Effects(gravity=opts.gravity, walls=True, particle_contact=False, friction=opts.friction > 0,
+                        rolling_friction=opts.rolling_friction > 0, rotation=not shape.is_sphere, breakage=False),
+        law=opts.contact, tension=opts.tension, stiffness=opts.stiffness, dt=dt, dtype=opts.dtype)
+
+
+def _contact_time_estimate(opts: DropOptions, shape: ShapeTemplate, mass: float) -> float:
+    if opts.contact == "hooke":
+        return math.pi * math.sqrt(mass / opts.stiffness)
+    e_star = mat.effective_youngs_modulus(
+        mat.Material("p", opts.density, mat.SINTER.poisson_ratio, mat.SINTER.shear_modulus), mat.STEEL)
+    return 2.87 * (mass**2 / (shape.radius * e_star**2 * opts.velocity)) ** 0.2
+
+
+def _auto_dt(opts, shape, mass):
+    """Resolve the contact with ``steps_per_contact`` steps (single particle: cheap)."""
+    return _contact_time_estimate(opts, shape, mass) / opts.steps_per_contact
+
+
+def drop_record(state, n_contacts):
+    return {"cf": state.compressive_force[0], "vz": state.velocity[0, 2], "contacts": n_contacts[0],
+            "z": state.position[0, 2]}
+
+
+def _initial_height(shape: ShapeTemplate, q: np.ndarray, gap: float) -> float:
+    """Centroid height so that the lowest point is ``gap`` above the plate."""
+    if shape.is_sphere:
+        return shape.radius + gap
+    rot = np.asarray(quat.to_matrix(np.asarray(q, np.float64)))
+    return float(-(shape.vertices @ rot.T)[:, 2].min()) + gap
+
+
+def run_drop(opts: DropOptions, *, shape: ShapeTemplate | None = None, return_records: bool = False):
+    """Run the drop test (``opts.orientations`` random orientations as one vmapped batch)."""
+    shape = shape or particle_shape(opts)
+    scene = drop_scene(opts, shape)
+    m = shape.mass(opts.density)
+    gap = 1e-3 * opts.diameter
+    t_c = _contact_time_estimate(opts, shape, m)
+    n_steps = int(math.ceil((gap / opts.velocity + 2.5 * t_c) / scene.dt)) + 10
+    rng = np.random.default_rng(opts.seed)
+    n = int(opts.orientations)
+    qs = np.tile([1.0, 0, 0, 0], (n, 1)) if (shape.is_sphere or n == 1 and opts.seed < 0) else quat.random_np(rng, n)
+    states = [scene.make_state(capacity=1, position=[[0.0, 0.0, _initial_height(shape, q, gap)]],
+                               velocity=[[0.0, 0.0, -opts.velocity]], orientation=q[None], seed=opts.seed)
+              for q in qs]
+    batch = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
+    cfg = scene.step_config()
+    params = scene.params()
+
+    def one(state):
+        return run_steps(cfg, params, state, n_steps, record=drop_record)[2]
+
+    rec = jax.tree_util.tree_map(np.asarray, jax.jit(jax.vmap(one))(batch))
+    per = [_summarise(rec["cf"][i], rec["vz"][i], rec["contacts"][i], scene.dt, opts.velocity) for i in range(n)]
+    summary = _drop_summary(opts, scene, shape, m, per, n_steps)
+    if return_records:
+        return summary, rec
+    return summary
+
+
+def _summarise(cf, vz, contacts, dt, v_in):
+    touching = np.nonzero(contacts > 0)[0]
+    if len(touching) == 0:
+        return {"max_cf": 0.0, "restitution": float("nan"), "contact_time": 0.0, "complete": False}
+    first = touching[0]
+    gaps = np.nonzero(contacts[first:] == 0)[0]
+    if len(gaps) == 0:
+        return {"max_cf": float(cf.max()), "restitution": float("nan"), "contact_time": float("nan"), "complete": False}
+    end = first + gaps[0]                                  # first step without contact
+    v_impact = -float(vz[first - 1]) if first > 0 else v_in
+    return {"max_cf": float(cf[first:end].max()), "restitution": float(vz[end]) / v_impact,
+            "contact_time": float((end - first) * dt), "complete": True}
+
+
+def _drop_summary(opts, scene, shape, m, per, n_steps):
+    cf = np.array([p["max_cf"] for p in per])
+    e = np.array([p["restitution"] for p in per])
+    tc = np.array([p["contact_time"] for p in per])
+    out = {
+        "scene": "drop", "shape": shape.name, "n_vertices": int(len(shape.vertices)),
+        "diameter_m": opts.diameter, "density_kg_m3": opts.density, "mass_kg": m, "volume_m3": shape.volume,
+        "velocity_m_s": opts.velocity, "specific_energy_J_per_kg": 0.5 * opts.velocity**2,
+        "contact": opts.contact, "restitution_requested": opts.restitution, "dt_s": scene.dt, "steps": n_steps,
+        "dtype": opts.dtype, "orientations": len(per), "complete": bool(all(p["complete"] for p in per)),
+        "max_compressive_force_N": float(np.median(cf)), "restitution": float(np.nanmedian(e)),
+        "contact_time_s": float(np.nanmedian(tc)),
+    }
+    if len(per) > 1:
+        out["max_compressive_force_spread_N"] = {
+            "min": float(cf.min()), "p05": float(np.percentile(cf, 5)), "p25": float(np.percentile(cf, 25)),
+            "p75": float(np.percentile(cf, 75)), "p95": float(np.percentile(cf, 95)), "max": float(cf.max()),
+            "std": float(cf.std(ddof=1))}
+        out["force_velocity_a"] = out["max_compressive_force_N"] / opts.velocity
+    if opts.contact == "hooke":
+        ref = analytic_hooke(stiffness=opts.stiffness, mass=m, restitution=opts.restitution, velocity=opts.velocity)
+        out.update(normal_stiffness_N_per_m=opts.stiffness, tangential_stiffness_N_per_m=opts.stiffness * 2 / 7,
+                   damping_ratio=ref["damping_ratio"] if opts.tension else
+                   mat.hooke_no_tension_damping_ratio(opts.restitution),
+                   dashpot_may_pull=opts.tension,
+                   analytic={k: ref[k] for k in ("max_compressive_force_N", "contact_time_s")} if opts.tension else None)
+    else:
+        e_star = float(scene.pairs.youngs_eff[0, 1])
+        out.update(effective_youngs_modulus_Pa=e_star, effective_radius_m=shape.radius,
+                   effective_shear_modulus_Pa=float(scene.pairs.shear_eff[0, 1]),
+                   damping_coefficient_beta=mat.hertz_damping_coefficient(opts.restitution),
+                   analytic={"elastic_max_compressive_force_N": analytic_hertz_peak(
+                       mass=m, velocity=opts.velocity, radius=shape.radius, youngs_eff=e_star)})
+    return out

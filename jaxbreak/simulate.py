@@ -1,0 +1,326 @@
+"""The step, composed at trace time from the scene's effects, and the chunked runner.
+
+One step (leapfrog / symplectic Euler, as LIGGGHTS' velocity Verlet with one force call):
+
+1. contact forces and torques at (x_n, v_{n-1/2})  — walls, particle pairs (if declared)
+2. gravity
+3. kick: v_{n+1/2} = v_{n-1/2} + F/m Δt, angular momentum L += τ Δt
+4. drift: x_{n+1} = x_n + v Δt; free-rigid-body rotation by a symmetric splitting into
+   exact rotations about the principal axes (conserves |L| exactly and energy to O(Δt²))
+5. breakage (if declared)
+6. error checks (sticky bits)
+
+The runner jits a ``lax.scan`` over a chunk of steps, checks the sticky error bits between
+chunks (raising, or re-allocating and re-running a chunk whose neighbour list overflowed)
+and samples frames.  Nothing is dropped silently.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import quaternion as quat
+from .contact import ContactParams, contact_forces
+from .geometry import plane_contacts, world_vertices
+from .scene import Scene, SceneParams, StepConfig
+from .state import ErrorCode, ParticleState, describe_errors
+
+__all__ = ["make_step", "simulate", "SimulationResult", "SimulationError", "default_record",
+           "kinetic_energy"]
+
+
+class SimulationError(RuntimeError):
+    """Raised by the runner when a sticky error bit is set."""
+
+
+# ------------------------------------------------------------------------------- stages
+
+
+def _pair_params(pairs, mat_a, mat_b) -> ContactParams:
+    return ContactParams(
+        restitution=pairs.restitution[mat_a, mat_b], friction=pairs.friction[mat_a, mat_b],
+        rolling_friction=pairs.rolling_friction[mat_a, mat_b], stiffness=pairs.stiffness[mat_a, mat_b],
+        tangential_ratio=pairs.tangential_ratio[mat_a, mat_b], damping=pairs.damping[mat_a, mat_b],
+        youngs_eff=pairs.youngs_eff[mat_a, mat_b], shear_eff=pairs.shear_eff[mat_a, mat_b])
+
+
+@dataclasses.dataclass(frozen=True)
+class _Geometry:
+    """Per-step particle geometry shared by the contact stages."""
+
+    rotation: jax.Array         # (C, 3, 3) body -> world
+    radius: jax.Array           # (C,)
+    is_sphere: jax.Array        # (C,)
+    vertices: jax.Array | None  # (C, V, 3) world, None when the scene has no polyhedra
+
+
+def particle_geometry(cfg: StepConfig, params: SceneParams, state: ParticleState) -> _Geometry:
+    shapes = params.shapes
+    rot = quat.to_matrix(state.orientation)
+    verts = None
+    if cfg.has_polyhedra:
+        verts = world_vertices(state.position, rot, shapes.vertices[state.shape_id])
+    return _Geometry(rot, shapes.radius[state.shape_id], shapes.is_sphere[state.shape_id], verts)
+
+
+def wall_stage(cfg: StepConfig, params: SceneParams, state: ParticleState, geo: _Geometry):
+    """Forces from walls: (force (C,3), torque (C,3), cf (C,), n_contacts (C,), springs)."""
+    walls = params.walls
+    depth, normal, point = plane_contacts(walls, state.position, geo.radius, geo.is_sphere, geo.vertices)
+    wall_vel = jnp.broadcast_to(walls.plane_velocity[None], point.shape)
+    wall_mat = walls.plane_material
+    if cfg.n_patches:
+        from .mesh_contact import mesh_contacts
+
+        d2, n2, p2 = mesh_contacts(walls, state.position, geo.radius, geo.is_sphere, geo.vertices)
+        depth = jnp.concatenate([depth, d2], 1)
+        normal = jnp.concatenate([normal, n2], 1)
+        point = jnp.concatenate([point, p2], 1)
+        wall_vel = jnp.concatenate([wall_vel, jnp.broadcast_to(walls.patch_velocity[None], p2.shape)], 1)
+        wall_mat = jnp.concatenate([wall_mat, walls.patch_material])
+    depth = jnp.where(state.alive[:, None], depth, -1)
+    arm = point - state.position[:, None, :]                                   # (C, W, 3)
+    v_point = state.velocity[:, None, :] + jnp.cross(state.angular_velocity[:, None, :], arm)
+    v_rel = v_point - wall_vel
+    w_rel = jnp.broadcast_to(state.angular_velocity[:, None, :], v_rel.shape)
+    p = _pair_params(params.pairs, state.material_id[:, None], wall_mat[None, :])
+    m_eff = jnp.broadcast_to(state.mass[:, None], depth.shape)
+    r_eff = jnp.broadcast_to(geo.radius[:, None], depth.shape)
+    f, tau_roll, fn, springs = contact_forces(cfg.law, p, depth, normal, v_rel, w_rel, m_eff, r_eff,
+                                              state.wall_spring, cfg.dt)
+    force = jnp.sum(f, axis=1)
+    torque = jnp.sum(jnp.cross(arm, f) + tau_roll, axis=1)
+    cf = jnp.sum(jnp.maximum(fn, 0), axis=1)
+    n_contacts = jnp.sum(depth > 0, axis=1, dtype=jnp.int32)
+    return force, torque, cf, n_contacts, springs
+
+
+def _free_rotation(q, omega, inertia, dt):
+    """Torque-free drift of orientation over dt by the symmetric principal-axis splitting."""
+    rot = quat.to_matrix(q)
+    ang_body = inertia * jnp.einsum("cji,cj->ci", rot, omega)          # L in the body frame
+    eye = jnp.eye(3, dtype=q.dtype)
+
+    def about(a, h, q, lb):
+        theta = lb[:, a] / inertia[:, a] * h
+        q = quat.multiply(q, quat.from_axis_angle(eye[a][None], theta))
+        c, s = jnp.cos(theta), jnp.sin(theta)
+        b, d = (a + 1) % 3, (a + 2) % 3
+        # the body frame turned by +θ about axis a: components of fixed L turn by −θ
+        lb_b = c * lb[:, b] + s * lb[:, d]
+        lb_d = -s * lb[:, b] + c * lb[:, d]
+        lb = lb.at[:, b].set(lb_b).at[:, d].set(lb_d)
+        return q, lb
+
+    for a, h in ((0, 0.5), (1, 0.5), (2, 1.0), (1, 0.5), (0, 0.5)):
+        q, ang_body = about(a, h * dt, q, ang_body)
+    q = quat.normalize(q)
+    omega = quat.rotate(q, ang_body / inertia)
+    return q, omega
+
+
+def integrate_stage(cfg: StepConfig, state: ParticleState, force, torque) -> ParticleState:
+    dt = cfg.dt
+    alive = state.alive[:, None]
+    vel = state.velocity + jnp.where(alive, force / state.mass[:, None], 0) * dt
+    pos = state.position + jnp.where(alive, vel, 0) * dt
+    q, omega = state.orientation, state.angular_velocity
+    if cfg.effects.rotation:
+        rot = quat.to_matrix(q)
+        # Δω = R I⁻¹ Rᵀ τ Δt (angular-momentum kick at fixed orientation)
+        d_omega = jnp.einsum("cij,cj->ci", rot, jnp.einsum("cji,cj->ci", rot, torque) / state.inertia) * dt
+        omega = omega + jnp.where(alive, d_omega, 0)
+        q, omega = _free_rotation(q, omega, state.inertia, dt)
+    return state.replace(position=pos, velocity=vel, orientation=q, angular_velocity=omega)
+
+
+def error_stage(cfg: StepConfig, state: ParticleState) -> ParticleState:
+    bad = ~(jnp.all(jnp.isfinite(state.position)) & jnp.all(jnp.isfinite(state.velocity))
+            & jnp.all(jnp.isfinite(state.angular_velocity)))
+    errors = state.errors | jnp.where(bad, ErrorCode.NAN, 0).astype(jnp.int32)
+    if cfg.domain_lower is not None:
+        lo = jnp.asarray(cfg.domain_lower, state.dtype)
+        hi = jnp.asarray(cfg.domain_upper, state.dtype)
+        out = state.alive & jnp.any((state.position < lo) | (state.position > hi), axis=-1)
+        errors = errors | jnp.where(jnp.any(out), ErrorCode.ESCAPED, 0).astype(jnp.int32)
+    return state.replace(errors=errors)
+
+
+def make_step(cfg: StepConfig) -> Callable:
+    """``step(params, state, nbrs) -> (state, nbrs)`` containing only ``cfg.effects``' stages."""
+    e = cfg.effects
+
+    def step(params: SceneParams, state: ParticleState, nbrs=None):
+        zeros = jnp.zeros_like(state.position)
+        force, torque = zeros, zeros
+        cf = jnp.zeros_like(state.mass)
+        n_contacts = jnp.zeros(state.capacity, jnp.int32)
+        geo = particle_geometry(cfg, params, state)
+        if e.walls and cfg.n_walls:
+            f, t, c, n, springs = wall_stage(cfg, params, state, geo)
+            force, torque, cf, n_contacts = force + f, torque + t, cf + c, n_contacts + n
+            state = state.replace(wall_spring=springs)
+        if e.particle_contact:
+            from .pairs import pair_stage
+
+            f, t, c, n, nbrs = pair_stage(cfg, params, state, geo, nbrs)
+            force, torque, cf, n_contacts = force + f, torque + t, cf + c, n_contacts + n
+        if e.gravity:
+            force = force + state.mass[:, None] * params.gravity[None, :]
+        state = integrate_stage(cfg, state, force, torque)
+        state = state.replace(compressive_force=jnp.where(state.alive, cf, 0))
+        if e.breakage:
+            from .breakage import breakage_stage
+
+            state = breakage_stage(cfg, params, state)
+        state = error_stage(cfg, state)
+        state = state.replace(step=state.step + 1, time=state.time + jnp.asarray(cfg.dt, state.dtype))
+        return state, nbrs, n_contacts
+
+    return step
+
+
+# ------------------------------------------------------------------------------- runner
+
+
+def kinetic_energy(state: ParticleState):
+    """Total translational + rotational kinetic energy of the alive particles [J]."""
+    rot = quat.to_matrix(state.orientation)
+    w_body = jnp.einsum("cji,cj->ci", rot, state.angular_velocity)
+    ke = 0.5 * state.mass * jnp.sum(state.velocity**2, -1) + 0.5 * jnp.sum(state.inertia * w_body**2, -1)
+    return jnp.sum(jnp.where(state.alive, ke, 0))
+
+
+def default_record(state: ParticleState, n_contacts):
+    """Per-step scalars kept by the runner: time, kinetic energy, max CF, alive count."""
+    return {"time": state.time, "kinetic_energy": kinetic_energy(state),
+            "max_compressive_force": jnp.max(state.compressive_force),
+            "n_alive": jnp.sum(state.alive)}
+
+
+@dataclasses.dataclass
+class SimulationResult:
+    """Final state, per-step records (numpy, stacked over steps) and sampled frames."""
+
+    state: ParticleState
+    records: dict
+    frames: dict
+    n_steps: int
+    nbrs: object = None
+
+
+@functools.lru_cache(maxsize=64)
+def _compiled_chunk(cfg: StepConfig, n: int, record: Callable, sample_every: int):
+    step = make_step(cfg)
+
+    def body(carry, _):
+        params, state, nbrs = carry
+        state, nbrs, n_contacts = step(params, state, nbrs)
+        return (params, state, nbrs), record(state, n_contacts)
+
+    def chunk(params, state, nbrs):
+        (params, state, nbrs), rec = jax.lax.scan(body, (params, state, nbrs), None, length=n)
+        return state, nbrs, rec
+
+    return jax.jit(chunk)
+
+
+def run_steps(cfg: StepConfig, params: SceneParams, state: ParticleState, n_steps: int, *,
+              nbrs=None, record: Callable = default_record):
+    """Jitted scan of ``n_steps`` (no checks): returns (state, nbrs, records). Differentiable."""
+    return _compiled_chunk(cfg, int(n_steps), record, 0)(params, state, nbrs)
+
+
+def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: int = 2000,
+             sample_every: int | None = None, record: Callable = default_record, progress: bool | None = None,
+             throw: bool = True, output: str | None = None, summary: dict | None = None,
+             params: SceneParams | None = None) -> SimulationResult:
+    """Run ``n_steps`` steps of ``scene`` from ``state``.
+
+    Args:
+      chunk_steps: steps per compiled ``lax.scan`` chunk; errors are checked between chunks.
+      sample_every: keep a frame (positions, orientations, velocities, alive, shape ids,
+        masses) every this many steps (rounded to whole chunks' boundaries: frames are taken
+        at chunk ends, so choose chunk_steps accordingly); None: first and last only.
+      record: ``fn(state, n_contacts) -> pytree`` of per-step values, stacked over steps.
+      progress: tqdm bar over chunks (default: when more than 10 chunks).
+      throw: raise :class:`SimulationError` on a sticky error bit (else return, bits set).
+      output: HDF5 path for frames + records + summary (written atomically).
+    """
+    if int(n_steps) != n_steps or n_steps < 0:
+        raise ValueError(f"n_steps must be a non-negative integer, got {n_steps!r}")
+    if int(chunk_steps) != chunk_steps or chunk_steps < 1:
+        raise ValueError(f"chunk_steps must be a positive integer, got {chunk_steps!r}")
+    if state.capacity and state.wall_spring.shape[1] != (len(scene.walls) if scene.effects.walls else 0):
+        raise ValueError("state was built for a different number of walls than the scene has")
+    params = scene.params() if params is None else params
+    nbrs = None
+    if scene.effects.particle_contact:
+        from .pairs import allocate_pairs
+
+        nbrs = allocate_pairs(scene, params, state)
+    chunk_steps = int(min(chunk_steps, max(n_steps, 1)))
+    n_chunks = math.ceil(n_steps / chunk_steps) if n_steps else 0
+    if sample_every is not None:
+        every_chunks = max(1, int(round(sample_every / chunk_steps)))
+    else:
+        every_chunks = None
+    frames = [_frame(state)]
+    records = []
+    show = (n_chunks > 10) if progress is None else progress
+    bar = None
+    if show:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=n_steps, unit="step", desc="jaxbreak")
+    done = 0
+    k = 0
+    while done < n_steps:
+        n = min(chunk_steps, n_steps - done)
+        cfg = scene.step_config(neighbors=None if nbrs is None else nbrs.config)
+        fn = _compiled_chunk(cfg, n, record, 0)
+        new_state, new_nbrs, rec = fn(params, state, nbrs)
+        if nbrs is not None:
+            from .pairs import overflowed, reallocate_pairs
+
+            if bool(overflowed(new_nbrs)):
+                # Re-run the chunk with a larger list: a missed contact is never silent.
+                nbrs = reallocate_pairs(scene, params, state, nbrs)
+                continue
+        state, nbrs = new_state, new_nbrs
+        errors = int(state.errors)
+        records.append(jax.tree_util.tree_map(np.asarray, rec))
+        done += n
+        k += 1
+        if bar is not None:
+            bar.update(n)
+        if every_chunks is not None and (k % every_chunks == 0 or done == n_steps):
+            frames.append(_frame(state))
+        elif every_chunks is None and done == n_steps:
+            frames.append(_frame(state))
+        if errors and throw:
+            if bar is not None:
+                bar.close()
+            raise SimulationError(f"step {int(state.step)}: {describe_errors(errors)}")
+    if bar is not None:
+        bar.close()
+    rec_all = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, 0), *records) if records else {}
+    frame_all = {key: np.stack([f[key] for f in frames]) for key in frames[0]}
+    result = SimulationResult(state=state, records=rec_all, frames=frame_all, n_steps=done, nbrs=nbrs)
+    if output is not None:
+        from .io import write_result
+
+        write_result(output, result, summary=summary or {}, scene=scene)
+    return result
+
+
+def _frame(state: ParticleState) -> dict:
+    return {"time": np.asarray(state.time), "position": np.asarray(state.position),
+            "orientation": np.asarray(state.orientation), "velocity": np.asarray(state.velocity),
+            "alive": np.asarray(state.alive), "shape_id": np.asarray(state.shape_id),
+            "mass": np.asarray(state.mass), "level": np.asarray(state.level)}

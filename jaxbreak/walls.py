@@ -1,0 +1,190 @@
+"""Walls: infinite planes, bounded rectangles and triangle meshes (trimesh), optionally with a
+tangential surface velocity (a conveyor belt).
+
+Every wall gives at most ONE contact per particle (depth, normal, point), so the contact
+stiffness does not depend on how many vertices of a polyhedron touch it.  A triangle mesh is
+split on load into planar patches (trimesh facets: connected coplanar triangles); each patch
+is one wall, and within a patch the deepest triangle contact is used.  Walls are static in
+space; their ``velocity`` only enters the relative velocity at the contact (belt surfaces).
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["Wall", "plane", "rectangle", "mesh_walls", "box_walls", "WallTable", "build_wall_table"]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Wall:
+    """One wall (host side).
+
+    ``kind`` "plane": ``point`` and outward ``normal`` (into the free space), optional
+    bounds ``u_axis``/``v_axis`` with ``half_extents`` (inf = unbounded).
+    ``kind`` "mesh": ``triangles`` (T, 3, 3) of one planar patch or a single triangle.
+    """
+
+    kind: str
+    material: int
+    name: str = "wall"
+    point: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
+    normal: np.ndarray = dataclasses.field(default_factory=lambda: np.array([0.0, 0.0, 1.0]))
+    u_axis: np.ndarray = dataclasses.field(default_factory=lambda: np.array([1.0, 0.0, 0.0]))
+    v_axis: np.ndarray = dataclasses.field(default_factory=lambda: np.array([0.0, 1.0, 0.0]))
+    half_extents: tuple = (np.inf, np.inf)
+    triangles: np.ndarray | None = None
+    velocity: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
+
+
+def _unit(v, name):
+    v = np.asarray(v, np.float64).reshape(-1)
+    if v.shape != (3,) or not np.all(np.isfinite(v)) or np.linalg.norm(v) == 0:
+        raise ValueError(f"{name} must be a finite non-zero 3-vector, got {v}")
+    return v / np.linalg.norm(v)
+
+
+def _tangential(velocity, normal, name):
+    vel = np.asarray(velocity, np.float64).reshape(3)
+    if not np.all(np.isfinite(vel)):
+        raise ValueError(f"{name} must be finite")
+    if abs(vel @ normal) > 1e-9 * max(1.0, np.linalg.norm(vel)):
+        raise ValueError(f"{name} must be tangential to the wall (a surface velocity), got {vel}")
+    return vel
+
+
+def plane(point, normal, *, material: int = 0, velocity=(0, 0, 0), name: str = "plane") -> Wall:
+    """An infinite plane through ``point`` [m] with unit ``normal`` pointing into the free side."""
+    n = _unit(normal, "normal")
+    p = np.asarray(point, np.float64).reshape(3)
+    u = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
+    u /= np.linalg.norm(u)
+    return Wall("plane", int(material), name, p, n, u, np.cross(n, u), (np.inf, np.inf), None,
+                _tangential(velocity, n, "velocity"))
+
+
+def rectangle(center, normal, u_axis, half_extents, *, material: int = 0, velocity=(0, 0, 0),
+              name: str = "rectangle") -> Wall:
+    """A bounded one-sided rectangle: contacts whose point projects outside are ignored."""
+    n = _unit(normal, "normal")
+    u = np.asarray(u_axis, np.float64) - (np.asarray(u_axis, np.float64) @ n) * n
+    u = _unit(u, "u_axis (must not be parallel to normal)")
+    he = tuple(float(h) for h in half_extents)
+    if len(he) != 2 or min(he) <= 0:
+        raise ValueError(f"half_extents must be two positive lengths, got {half_extents}")
+    return Wall("plane", int(material), name, np.asarray(center, np.float64).reshape(3), n, u, np.cross(n, u),
+                he, None, _tangential(velocity, n, "velocity"))
+
+
+def box_walls(lower, upper, *, material: int = 0, floor_only: bool = False, top: bool = False) -> list[Wall]:
+    """Planes bounding the box [lower, upper] from the inside (floor, 4 sides, optional top)."""
+    lo, hi = np.asarray(lower, float), np.asarray(upper, float)
+    walls = [plane(lo, [0, 0, 1], material=material, name="floor")]
+    if not floor_only:
+        walls += [plane(lo, [1, 0, 0], material=material, name="x-"), plane(hi, [-1, 0, 0], material=material, name="x+"),
+                  plane(lo, [0, 1, 0], material=material, name="y-"), plane(hi, [0, -1, 0], material=material, name="y+")]
+    if top:
+        walls.append(plane(hi, [0, 0, -1], material=material, name="top"))
+    return walls
+
+
+def mesh_walls(source, *, material: int = 0, velocity=(0, 0, 0), name: str | None = None,
+               flip: bool = False) -> list[Wall]:
+    """Walls from a triangle mesh (STL/OBJ/... via trimesh, or a trimesh object).
+
+    The mesh is split into planar patches (one wall each).  Triangle normals (their winding)
+    give the side particles are on; ``flip`` reverses them (e.g. for the inside of a closed
+    box mesh).
+    """
+    import trimesh
+
+    if isinstance(source, (str, os.PathLike)):
+        if not os.path.exists(source):
+            raise ValueError(f"wall mesh file {os.fspath(source)!r} does not exist")
+        try:
+            mesh = trimesh.load(source, force="mesh")
+        except Exception as err:
+            raise ValueError(f"wall mesh file {os.fspath(source)!r} could not be read: {err}") from None
+        name = name or os.path.splitext(os.path.basename(source))[0]
+    else:
+        mesh, name = source, name or "mesh"
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise ValueError("wall mesh must be a non-empty triangle mesh")
+    tris = np.asarray(mesh.triangles, np.float64)
+    if flip:
+        tris = tris[:, ::-1]
+    groups = [list(f) for f in mesh.facets]
+    seen = set(i for g in groups for i in g)
+    groups += [[i] for i in range(len(tris)) if i not in seen]
+    walls = []
+    for k, g in enumerate(groups):
+        t = tris[g]
+        n = np.cross(t[0, 1] - t[0, 0], t[0, 2] - t[0, 0])
+        if np.linalg.norm(n) == 0:
+            continue  # degenerate sliver triangle: no area, no contact
+        n = n / np.linalg.norm(n)
+        walls.append(Wall("mesh", int(material), f"{name}_{k}", t[0, 0], n, triangles=t,
+                          velocity=_tangential(velocity, n, "velocity") if len(g) > 0 else np.zeros(3)))
+    return walls
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class WallTable:
+    """Device arrays of the scene's walls (W walls; planes first, then mesh patches).
+
+    planes: point (P, 3), normal (P, 3), u (P, 3), v (P, 3), half (P, 2), velocity (P, 3),
+    material (P,).  mesh: triangles (T, 3, 3), owner (T,) patch index in [0, Q), normal (Q, 3),
+    velocity (Q, 3), material (Q,).  Wall index w < P is a plane, else patch w - P.
+    """
+
+    plane_point: jax.Array
+    plane_normal: jax.Array
+    plane_u: jax.Array
+    plane_v: jax.Array
+    plane_half: jax.Array
+    plane_velocity: jax.Array
+    plane_material: jax.Array
+    tri: jax.Array
+    tri_owner: jax.Array
+    patch_normal: jax.Array
+    patch_velocity: jax.Array
+    patch_material: jax.Array
+
+    @property
+    def n_planes(self) -> int:
+        return self.plane_point.shape[0]
+
+    @property
+    def n_patches(self) -> int:
+        return self.patch_normal.shape[0]
+
+
+def build_wall_table(walls: Sequence[Wall], *, dtype="float32") -> WallTable:
+    f = jnp.dtype(dtype)
+    planes = [w for w in walls if w.kind == "plane"]
+    patches = [w for w in walls if w.kind == "mesh"]
+
+    def arr(rows, shape, dt=f):
+        return jnp.asarray(np.array(rows, np.float64).reshape(shape), dt)
+
+    tris = [w.triangles for w in patches]
+    owner = [np.full(len(t), k) for k, t in enumerate(tris)]
+    return WallTable(
+        plane_point=arr([w.point for w in planes], (-1, 3)),
+        plane_normal=arr([w.normal for w in planes], (-1, 3)),
+        plane_u=arr([w.u_axis for w in planes], (-1, 3)),
+        plane_v=arr([w.v_axis for w in planes], (-1, 3)),
+        plane_half=jnp.asarray(np.array([w.half_extents for w in planes], np.float64).reshape(-1, 2), f),
+        plane_velocity=arr([w.velocity for w in planes], (-1, 3)),
+        plane_material=jnp.asarray(np.array([w.material for w in planes], np.int32).reshape(-1), jnp.int32),
+        tri=jnp.asarray(np.concatenate(tris, 0) if tris else np.zeros((0, 3, 3)), f),
+        tri_owner=jnp.asarray(np.concatenate(owner) if owner else np.zeros(0), jnp.int32),
+        patch_normal=arr([w.normal for w in patches], (-1, 3)),
+        patch_velocity=arr([w.velocity for w in patches], (-1, 3)),
+        patch_material=jnp.asarray(np.array([w.material for w in patches], np.int32).reshape(-1), jnp.int32),
+    )
