@@ -33,7 +33,7 @@ def _add_drop(sub):
     p.add_argument("--velocity", type=float, default=5.0, help="impact velocity [m/s]")
     p.add_argument("--contact", choices=["hooke", "hertz"], default="hooke")
     p.add_argument("--restitution", type=float, default=0.43)
-    p.add_argument("--stiffness", type=float, default=1e7, help="Hooke normal stiffness [N/m]")
+    p.add_argument("--stiffness", type=float, default=1e6, help="Hooke normal stiffness [N/m]")
     p.add_argument("--friction", type=float, default=0.839)
     p.add_argument("--rolling-friction", type=float, default=0.0)
     p.add_argument("--no-tension", action="store_true", help="Hooke: the dashpot may not pull")
@@ -80,7 +80,56 @@ def build_parser():
     return parser
 
 
-_EXTRA_COMMANDS = []
+def _add_impact25(sub):
+    p = sub.add_parser("impact25", help="25 identical sinter particles hit a steel plate and break (paper Fig. 4)")
+    p.add_argument("--velocity", type=float, default=10.0, help="impact velocity [m/s]")
+    p.add_argument("--replicates", type=_positive_int, default=1, help="independent runs (one vmapped batch)")
+    p.add_argument("--model", default=None, help="breakage model JSON (default: the embedded illustrative example)")
+    p.add_argument("--particles", type=_positive_int, default=25)
+    p.add_argument("--resolution", type=_positive_int, default=18, help="UV-sphere resolution of the parent")
+    p.add_argument("--levels", type=_positive_int, default=1, help="breakage levels L (multiple breakage)")
+    p.add_argument("--delay", type=_positive_int, default=75, help="breakage delay [steps]")
+    p.add_argument("--stiffness", type=float, default=1e6, help="Hooke normal stiffness [N/m]")
+    p.add_argument("--dt", type=float, default=None)
+    p.add_argument("--dtype", choices=["float32", "float64"], default="float32")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--offset", type=float, default=0.0, help="explosion offset [m]")
+    p.add_argument("--capacity", type=_positive_int, default=None, help="particle slots (default: enough)")
+    p.add_argument("--out", default=None, help="write the summary JSON here (atomically)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_run_impact25)
+
+
+def _run_impact25(args):
+    from .scenes.impact25 import ImpactOptions, run_impact
+
+    _x64(args)
+    out = run_impact(ImpactOptions(
+        velocity=args.velocity, replicates=args.replicates, model=args.model, n_particles=args.particles,
+        resolution=args.resolution, levels=args.levels, delay=args.delay, stiffness=args.stiffness, dt=args.dt,
+        dtype=args.dtype, seed=args.seed, explosion_offset=args.offset, capacity=args.capacity))
+    if args.out:
+        from .io import write_json
+        write_json(args.out, out)
+    return out
+
+
+def _add_patterns(sub):
+    from .patterns import add_cli_arguments
+
+    p = sub.add_parser("patterns", help="build a Voronoi breakage-pattern library (HDF5 + picture like Fig. 2)")
+    add_cli_arguments(p)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=lambda args: __import__("jaxbreak.patterns", fromlist=["run_cli"]).run_cli(args))
+
+
+def _x64(args):
+    if getattr(args, "dtype", None) == "float64":
+        import jax
+        jax.config.update("jax_enable_x64", True)
+
+
+_EXTRA_COMMANDS = [_add_impact25, _add_patterns]
 
 
 def main(argv=None) -> int:

@@ -63,6 +63,7 @@ class ParticleState:
         parent's, so random draws do not depend on slot order or padding.
       wall_spring: (C, W, 3) tangential spring per particle-wall pair [m].
       step: () int32;  time: () [s];  errors: () int32 sticky :class:`ErrorCode` bits.
+      breakage_events: () int32 number of particle replacements so far.
     """
 
     position: jax.Array
@@ -85,6 +86,7 @@ class ParticleState:
     step: jax.Array
     time: jax.Array
     errors: jax.Array
+    breakage_events: jax.Array
 
     @property
     def capacity(self) -> int:
@@ -163,7 +165,9 @@ def make_state(*, capacity: int, shapes, densities: Sequence[float], position, s
         return out
 
     f = jnp.dtype(dtype)
-    keys = jax.random.key_data(jax.random.split(jax.random.key(seed), capacity))
+    # Key of particle i = fold_in(run key, i): independent of the capacity and of padding.
+    root = jax.random.key(seed)
+    keys = jax.vmap(lambda i: jax.random.key_data(jax.random.fold_in(root, i)))(jnp.arange(capacity))
     idle_q = np.tile([1.0, 0.0, 0.0, 0.0], (capacity, 1))
     idle_q[:n] = q
     return ParticleState(
@@ -183,6 +187,7 @@ def make_state(*, capacity: int, shapes, densities: Sequence[float], position, s
         key=keys,
         wall_spring=jnp.zeros((capacity, max(int(n_walls), 0), 3), f),
         step=jnp.zeros((), jnp.int32), time=jnp.zeros((), f), errors=jnp.zeros((), jnp.int32),
+        breakage_events=jnp.zeros((), jnp.int32),
     )
 
 

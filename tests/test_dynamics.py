@@ -15,7 +15,7 @@ from jaxbreak.shapes import box, convex_polyhedron, sphere, uv_sphere
 from jaxbreak.simulate import kinetic_energy, make_step, run_steps, simulate
 
 
-def record_z(state, n_contacts):
+def record_z(state, n_contacts, params=None):
     return {"z": state.position[0, 2], "vz": state.velocity[0, 2], "ke": kinetic_energy(state),
             "c": n_contacts[0], "L": angular_momentum(state), "w": state.angular_velocity[0]}
 
@@ -111,7 +111,7 @@ def test_fast_impact_stays_finite_and_bounded(dtype):
     for shape in ("sphere", "uvsphere"):
         out = run_drop(DropOptions(shape=shape, velocity=30.0, dtype=dtype, resolution=12))
         assert out["complete"] and math.isfinite(out["max_compressive_force_N"])
-        peak = 30.0 * math.sqrt(1e7 * out["mass_kg"]) * mat.hooke_peak_force_factor(out["damping_ratio"])
+        peak = 30.0 * math.sqrt(out["normal_stiffness_N_per_m"] * out["mass_kg"]) * mat.hooke_peak_force_factor(out["damping_ratio"])
         assert out["max_compressive_force_N"] <= 1.05 * peak
         assert 0 < out["restitution"] <= 1.0
 

@@ -34,7 +34,7 @@ class DropOptions:
     velocity: float = 5.0
     contact: str = "hooke"
     restitution: float = 0.43
-    stiffness: float = 1e7
+    stiffness: float = 1e6
     friction: float = 0.839
     rolling_friction: float = 0.0
     tension: bool = True
@@ -116,7 +116,7 @@ def _auto_dt(opts, shape, mass):
     return _contact_time_estimate(opts, shape, mass) / opts.steps_per_contact
 
 
-def drop_record(state, n_contacts):
+def drop_record(state, n_contacts, params=None):
     return {"cf": state.compressive_force[0], "vz": state.velocity[0, 2], "contacts": n_contacts[0],
             "z": state.position[0, 2]}
 

@@ -1,0 +1,174 @@
+"""The paper's Fig. 4 scene: 25 identical 40 mm, 47 g sinter particles (density 1455 kg/m³)
+hit a steel plate at velocity V (5, 10, 15 m/s -> 12.5, 50, 112.5 J/kg) and are replaced by
+breakage patterns with the probabilities of the breakage model.  Replicates (independent
+keys) run as one ``vmap`` and give the PSD mean ± std (the paper averages 25 simulations).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import materials as mat
+from ..breakage import BreakageSetup
+from ..breakage_model import default_model, load_model
+from ..patterns import build_library
+from ..scene import Effects, Scene
+from ..sensors import psd_fractions, psd_record
+from ..shapes import uv_sphere
+from ..simulate import SimulationError, run_steps
+from ..state import describe_errors
+from ..walls import plane
+
+__all__ = ["ImpactOptions", "impact_scene", "run_impact", "scene_force_law"]
+
+DEFAULT_CLASSES = ("25-40", "16-25", "10-16", "6-10", "0-6")
+
+
+@dataclasses.dataclass(frozen=True)
+class ImpactOptions:
+    """Options of the impact scene (SI units)."""
+
+    velocity: float = 10.0
+    replicates: int = 1
+    model: str | None = None            # breakage model JSON; None: the embedded example
+    n_particles: int = 25
+    diameter: float = 0.040
+    density: float = 1455.0
+    resolution: int = 18
+    levels: int = 1
+    delay: int = 75
+    stiffness: float = 1e6
+    dt: float | None = None
+    seed: int = 0
+    pattern_seed: int = 0
+    explosion_offset: float = 0.0
+    dtype: str = "float32"
+    capacity: int | None = None
+    velocity_factor: float | None = None
+    surface_energy: float | None = None
+    size_classes: tuple = DEFAULT_CLASSES
+
+    def __post_init__(self):
+        for name in ("velocity", "diameter", "density", "stiffness"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive number, got {v!r}")
+        for name in ("replicates", "n_particles", "levels", "resolution"):
+            v = getattr(self, name)
+            if int(v) != v or v < 1:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+
+
+def scene_force_law(stiffness: float, restitution: float) -> tuple[float, float]:
+    """(A, b) of maxCF = A m^b v for a Hooke contact of constant stiffness (b = 1/2):
+    the damped oscillator's peak force v √(k m) g(ζ) (dashpot may pull)."""
+    zeta = float(mat.damping_ratio_from_restitution(np.float64(restitution)))
+    return math.sqrt(stiffness) * mat.hooke_peak_force_factor(zeta), 0.5
+
+
+def impact_scene(opts: ImpactOptions, *, library=None):
+    """(scene, model, force-law source) for the options."""
+    parent = uv_sphere(opts.diameter, opts.resolution, name=opts.size_classes[0])
+    if library is None:
+        library = build_library(parent, density=opts.density, size_classes=list(opts.size_classes),
+                                levels=opts.levels, seed=opts.pattern_seed, explosion_offset=opts.explosion_offset)
+    inter = mat.SHATTER_INTERACTIONS[("sinter", "steel")]
+    if opts.model is None:
+        model = default_model()
+        A, b = scene_force_law(opts.stiffness, inter.restitution)
+        model = dataclasses.replace(model, force_law_A=A, force_law_b=b)
+        source = "analytic Hooke peak force for the scene's stiffness and sinter-steel restitution"
+    else:
+        model = load_model(opts.model)
+        source = f"model file {opts.model}"
+    setup = BreakageSetup(library, model, delay=opts.delay, velocity_factor=opts.velocity_factor,
+                          surface_energy=opts.surface_energy)
+    sinter = dataclasses.replace(mat.SINTER, density=opts.density)
+    kwargs = dict(shapes=library.templates, materials=[sinter, mat.STEEL], interactions=mat.SHATTER_INTERACTIONS,
+                  walls=[plane([0, 0, 0], [0, 0, 1], material=1, name="plate")],
+                  effects=Effects(gravity=True, walls=True, particle_contact=False, friction=True, breakage=True),
+                  law="hooke", stiffness=opts.stiffness, dtype=opts.dtype, class_names=library.size_classes,
+                  breakage=setup)
+    if opts.dt is None:
+        probe = Scene(dt=1e-12, **kwargs)
+        dt = min(5e-6, probe.critical_time_step())
+    else:
+        dt = opts.dt
+    return Scene(dt=dt, **kwargs), model, source
+
+
+def _grid(n, spacing):
+    side = math.ceil(math.sqrt(n))
+    ij = np.array([(i, j) for i in range(side) for j in range(side)][:n], float)
+    return (ij - (side - 1) / 2) * spacing
+
+
+def run_impact(opts: ImpactOptions, *, library=None, return_states: bool = False):
+    """Run the scene; returns the summary (and the final batched state if asked)."""
+    scene, model, source = impact_scene(opts, library=library)
+    setup = scene.breakage
+    tables = setup._np
+    n = int(opts.n_particles)
+    parent = scene.shapes[0]
+    max_leaves = int(tables["n_fragments"].max())
+    capacity = opts.capacity or n * max_leaves + n
+    gap = 1e-3
+    xy = _grid(n, 1.6 * opts.diameter)
+    pos = np.column_stack([xy, np.full(n, parent.radius + gap)])
+    t_contact = math.pi * math.sqrt(parent.mass(opts.density) / opts.stiffness)
+    n_steps = int(math.ceil((gap / opts.velocity + 1.5 * t_contact) / scene.dt)) + 2 * opts.delay + 100
+    states = [scene.make_state(capacity=capacity, position=pos, velocity=[0, 0, -opts.velocity],
+                               orientation=_orientations(n, 7919 * (opts.seed + r)), seed=opts.seed + r)
+              for r in range(opts.replicates)]
+    batch = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
+    cfg, params = scene.step_config(), scene.params()
+    final, _, rec = jax.jit(jax.vmap(lambda s: run_steps(cfg, params, s, n_steps, record=psd_record)))(batch)
+    errors = np.asarray(final.errors)
+    if np.any(errors):
+        bits = int(np.bitwise_or.reduce(errors))
+        needed = ""
+        if bits & 2:
+            needed = f" (capacity {capacity} was too small; pass a larger capacity)"
+        raise SimulationError(f"impact25: {describe_errors(bits)}{needed}")
+    cm = np.asarray(rec["class_mass"])[:, -1]          # (R, J) at the end
+    psd = psd_fractions(cm)
+    classes = list(scene.class_names)
+    m0 = np.asarray(rec["mass"])[:, 0]
+    m1 = np.asarray(rec["mass"])[:, -1]
+    out = {
+        "scene": "impact25", "velocity_m_s": opts.velocity, "specific_energy_J_per_kg": 0.5 * opts.velocity**2,
+        "n_particles": n, "replicates": opts.replicates, "particle_mass_kg": parent.mass(opts.density),
+        "dt_s": scene.dt, "steps": n_steps, "capacity": capacity, "dtype": opts.dtype, "levels": opts.levels,
+        "breakage_delay_steps": opts.delay, "stiffness_N_per_m": opts.stiffness,
+        "force_law": {"A": model.force_law_A, "b": model.force_law_b, "source": source},
+        "model_provenance": model.provenance,
+        "psd": {c: {"mean": float(psd[:, j].mean()), "std": float(psd[:, j].std(ddof=1)) if len(psd) > 1 else 0.0}
+                for j, c in enumerate(classes)},
+        "psd_per_replicate": {c: psd[:, j].tolist() for j, c in enumerate(classes)},
+        "model_probabilities_at_energy": dict(zip(classes, _model_probs(model, 0.5 * opts.velocity**2))),
+        "fines_class": classes[-1], "fines_mass_fraction_mean": float(psd[:, -1].mean()),
+        "mass_initial_kg": float(m0.mean()), "mass_final_kg": float(m1.mean()),
+        "mass_relative_change_max": float(np.max(np.abs(m1 - m0) / m0)),
+        "n_breakage_events": float(np.asarray(final.breakage_events).mean()),
+        "n_breakage_events_per_replicate": np.asarray(final.breakage_events).tolist(),
+        "particle_contact": False,
+    }
+    if return_states:
+        return out, final, rec
+    return out
+
+
+def _model_probs(model, energy):
+    from ..breakage_model import probabilities_at
+
+    return [float(x) for x in np.asarray(probabilities_at(model, energy)).reshape(-1)]
+
+
+def _orientations(n, seed):
+    from ..quaternion import random_np
+
+    return random_np(np.random.default_rng(seed), n)
