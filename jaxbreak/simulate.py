@@ -197,7 +197,7 @@ def kinetic_energy(state: ParticleState):
     return jnp.sum(jnp.where(state.alive, ke, 0))
 
 
-def default_record(state: ParticleState, n_contacts):
+def default_record(state: ParticleState, n_contacts, params=None):
     """Per-step scalars kept by the runner: time, kinetic energy, max CF, alive count."""
     return {"time": state.time, "kinetic_energy": kinetic_energy(state),
             "max_compressive_force": jnp.max(state.compressive_force),
@@ -222,7 +222,7 @@ def _compiled_chunk(cfg: StepConfig, n: int, record: Callable, sample_every: int
     def body(carry, _):
         params, state, nbrs = carry
         state, nbrs, n_contacts = step(params, state, nbrs)
-        return (params, state, nbrs), record(state, n_contacts)
+        return (params, state, nbrs), record(state, n_contacts, params)
 
     def chunk(params, state, nbrs):
         (params, state, nbrs), rec = jax.lax.scan(body, (params, state, nbrs), None, length=n)
@@ -248,7 +248,8 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
       sample_every: keep a frame (positions, orientations, velocities, alive, shape ids,
         masses) every this many steps (rounded to whole chunks' boundaries: frames are taken
         at chunk ends, so choose chunk_steps accordingly); None: first and last only.
-      record: ``fn(state, n_contacts) -> pytree`` of per-step values, stacked over steps.
+      record: ``fn(state, n_contacts, params) -> pytree`` of per-step values, stacked over
+        steps (a module-level function: it is part of the compile cache key).
       progress: tqdm bar over chunks (default: when more than 10 chunks).
       throw: raise :class:`SimulationError` on a sticky error bit (else return, bits set).
       output: HDF5 path for frames + records + summary (written atomically).
