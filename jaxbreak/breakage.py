@@ -216,11 +216,16 @@ def _interp_rows(energy, knots, table):
 
 
 def breakage_stage(cfg, params, state: ParticleState) -> ParticleState:
-    """History update, peak detection, timer and replacement (see the module docstring)."""
+    """History update, peak detection, timer and replacement (see the module docstring).
+
+    The cheap part (history, Eq. 5 peaks, timers) runs for every particle each step; the
+    evaluation (Eq. 2, Eq. 6, interpolation, random draw) and the replacement run inside a
+    ``lax.cond`` only in steps where some timer expires, on at most ``max_breaks_per_step``
+    compacted particles.
+    """
     bc: BreakageConfig = cfg.breakage
     t: BreakageTables = params.breakage
     shapes = params.shapes
-    dtype = state.dtype
     cf = state.compressive_force
     breakable = state.alive & shapes.breakable[state.shape_id]
     cls = t.shape_class[state.shape_id]
@@ -230,45 +235,49 @@ def breakage_stage(cfg, params, state: ParticleState) -> ParticleState:
     max_cf = jnp.where(peak, jnp.maximum(state.max_cf, state.cf_prev1), state.max_cf)
     fire = breakable & (state.breakage_timer == 1) & ~peak & (max_cf > 0)
     timer = jnp.where(peak, bc.delay, jnp.maximum(state.breakage_timer - 1, 0)).astype(jnp.int32)
-
-    # Eq. 2 and Eq. 6: back-calculated impact velocity and specific energy.
-    v = max_cf / a
-    energy = 0.5 * v * v
-    probs = _interp_rows(energy, t.knots, t.probabilities[cls])          # (C, J)
-    keys = jax.vmap(lambda k: jax.random.fold_in(jax.random.wrap_key_data(k), state.step))(state.key)
-    u = jax.vmap(lambda k: jax.random.uniform(k, (), dtype))(keys)
-    cum = jnp.cumsum(probs, axis=1)
-    choice = jnp.minimum(jnp.sum(cum < u[:, None] * cum[:, -1:], axis=1), bc.n_classes - 1).astype(jnp.int32)
-    n_frag = t.n_fragments[state.shape_id, choice]
-    breaks = fire & (choice != cls) & (energy >= t.min_energy[cls]) & (n_frag > 0)
-    max_cf = jnp.where(fire & ~breaks, 0, max_cf)                       # evaluated, no replacement: reset
-
     state = state.replace(cf_prev2=state.cf_prev1, cf_prev1=cf, max_cf=max_cf, breakage_timer=timer)
-    return jax.lax.cond(jnp.any(breaks), lambda *a: _replace(*a, bc), lambda s, *_: s,
-                        state, params, breaks, choice, n_frag)
+    return jax.lax.cond(jnp.any(fire), lambda s, f: _evaluate(s, params, f, bc), lambda s, f: s, state, fire)
 
 
-def _replace(state: ParticleState, params, breaks, choice, n_frag, bc: BreakageConfig) -> ParticleState:
-    """Swap breaking particles for their patterns (parent slot + ranked free slots).
+def _evaluate(state: ParticleState, params, fire, bc: BreakageConfig) -> ParticleState:
+    """Evaluate the particles whose timer expired; replace those that break.
 
-    At most ``bc.max_breaks_per_step`` parents are replaced per step (static, keeps the
-    work bounded); further ones keep their timer at 1 and are replaced in the next steps
+    At most ``bc.max_breaks_per_step`` particles are evaluated per step (static, keeps the
+    work bounded); further ones keep their timer at 1 and are evaluated in the next steps
     with a fresh draw — deferred, never dropped.
     """
     t: BreakageTables = params.breakage
     shapes = params.shapes
     C, F, B = state.capacity, bc.max_fragments, bc.max_breaks_per_step
     dtype = state.dtype
-    parent = jnp.nonzero(breaks, size=B, fill_value=C)[0].astype(jnp.int32)       # (B,)
-    ok = parent < C
+    parent = jnp.nonzero(fire, size=B, fill_value=C)[0].astype(jnp.int32)         # (B,)
+    live = parent < C
     p = jnp.minimum(parent, C - 1)
-    deferred = breaks & ~jnp.zeros(C, bool).at[parent].set(True, mode="drop")
-    nf = jnp.where(ok, n_frag[p], 0)
+    deferred = fire & ~jnp.zeros(C, bool).at[parent].set(True, mode="drop")
+
+    # Eq. 2 and Eq. 6: back-calculated impact velocity and specific energy.
+    sid = state.shape_id[p]
+    cls = t.shape_class[sid]
+    a = t.force_A * state.mass[p] ** t.force_b
+    v = state.max_cf[p] / a
+    energy = 0.5 * v * v
+    probs = _interp_rows(energy, t.knots, t.probabilities[cls])          # (B, J), Fig. 3
+    keys = jax.vmap(lambda k: jax.random.fold_in(jax.random.wrap_key_data(k), state.step))(state.key[p])
+    u = jax.vmap(lambda k: jax.random.uniform(k, (), dtype))(keys)
+    cum = jnp.cumsum(probs, axis=1)
+    choice = jnp.minimum(jnp.sum(cum < u[:, None] * cum[:, -1:], axis=1), bc.n_classes - 1).astype(jnp.int32)
+    nf = t.n_fragments[sid, choice]
+    breaks = live & (choice != cls) & (energy >= t.min_energy[cls]) & (nf > 0)
+    evaluated = jnp.zeros(C, bool).at[parent].set(live, mode="drop")
+    state = state.replace(max_cf=jnp.where(evaluated, 0, state.max_cf),
+                          breakage_timer=jnp.where(deferred, 1, state.breakage_timer).astype(jnp.int32))
+
+    nf = jnp.where(breaks, nf, 0)
     need = jnp.maximum(nf - 1, 0)
     start = jnp.cumsum(need) - need                                      # exclusive prefix sum
     free = ~state.alive
     overflow = jnp.sum(need) > jnp.sum(free)
-    ok = ok & ~overflow                                                  # break nothing, raise on host
+    ok = breaks & ~overflow                                              # break nothing, raise on host
     free_rank = jnp.cumsum(free) - 1
     slot_of_rank = jnp.full((C,), C, jnp.int32).at[jnp.where(free, free_rank, C)].set(
         jnp.arange(C, dtype=jnp.int32), mode="drop")
@@ -279,10 +288,9 @@ def _replace(state: ParticleState, params, breaks, choice, n_frag, bc: BreakageC
     target = jnp.where(f_idx == 0, p[:, None], slot_of_rank[rank])
     target = jnp.where(valid, target, C).reshape(-1)                     # C = masked lane
 
-    sid, ch = state.shape_id[p], choice[p]
-    frag_shape = t.fragment_shape[sid, ch]                               # (B, F)
-    rel_pos = t.fragment_position[sid, ch]                               # (B, F, 3)
-    rel_q = t.fragment_orientation[sid, ch]                              # (B, F, 4)
+    frag_shape = t.fragment_shape[sid, choice]                           # (B, F)
+    rel_pos = t.fragment_position[sid, choice]                           # (B, F, 3)
+    rel_q = t.fragment_orientation[sid, choice]                          # (B, F, 4)
     q_parent = state.orientation[p]
     rot = quat.to_matrix(q_parent)                                       # (B, 3, 3)
     arm = jnp.einsum("bij,bfj->bfi", rot, rel_pos)
@@ -301,11 +309,11 @@ def _replace(state: ParticleState, params, breaks, choice, n_frag, bc: BreakageC
     elif bc.correction == "surface":
         ke = 0.5 * state.mass[p] * jnp.sum(state.velocity[p] ** 2, -1) + 0.5 * jnp.sum(
             state.inertia[p] * jnp.einsum("bji,bj->bi", rot, omega) ** 2, -1)
-        loss = t.surface_energy * t.new_surface[sid, ch]
+        loss = t.surface_energy * t.new_surface[sid, choice]
         scale = jnp.sqrt(jnp.clip(1 - loss / jnp.maximum(ke, 1e-30), 0, 1))
         vel = vel * scale[:, None, None]
         omega_f = omega_f * scale[:, None, None]
-    keys = jax.vmap(lambda k: jax.vmap(lambda i: jax.random.key_data(jax.random.fold_in(k, i)))(
+    frag_keys = jax.vmap(lambda k: jax.vmap(lambda i: jax.random.key_data(jax.random.fold_in(k, i)))(
         jnp.arange(1, F + 1)))(jax.vmap(jax.random.wrap_key_data)(state.key[p]))   # (B, F, 2)
 
     def put(field, value):
@@ -326,8 +334,8 @@ def _replace(state: ParticleState, params, breaks, choice, n_frag, bc: BreakageC
         level=put(state.level, state.level[p][:, None] + 1),
         cf_prev2=put(state.cf_prev2, zero), cf_prev1=put(state.cf_prev1, zero),
         max_cf=put(state.max_cf, zero), compressive_force=put(state.compressive_force, zero),
-        breakage_timer=put(jnp.where(deferred, 1, state.breakage_timer), jnp.zeros((B, F), jnp.int32)),
-        key=put(state.key, keys),
+        breakage_timer=put(state.breakage_timer, jnp.zeros((B, F), jnp.int32)),
+        key=put(state.key, frag_keys),
         wall_spring=put(state.wall_spring, jnp.zeros((B, F) + state.wall_spring.shape[1:], dtype)),
         errors=state.errors | jnp.where(overflow, ErrorCode.SLOT_OVERFLOW, 0).astype(jnp.int32),
         breakage_events=state.breakage_events + jnp.sum(ok, dtype=jnp.int32),

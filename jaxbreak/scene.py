@@ -217,8 +217,9 @@ class Scene:
 
     def params(self) -> SceneParams:
         shapes = build_shape_table(self.all_shapes, dtype=self.dtype, class_names=self.class_names)
-        if self.effects.particle_contact and any(not s.is_sphere for s in self.all_shapes):
-            from .narrowphase_support import attach_features
+        has_mesh = self.effects.walls and any(w.kind == "mesh" for w in self.walls)
+        if (self.effects.particle_contact or has_mesh) and any(not s.is_sphere for s in self.all_shapes):
+            from .features import attach_features
             shapes = attach_features(shapes, self.all_shapes, dtype=self.dtype)
         walls = build_wall_table(self.walls, dtype=self.dtype) if (self.effects.walls and self.walls) else None
         brk = self.breakage.tables(self.dtype) if (self.effects.breakage and self.breakage is not None) else None

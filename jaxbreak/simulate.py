@@ -78,7 +78,11 @@ def wall_stage(cfg: StepConfig, params: SceneParams, state: ParticleState, geo: 
     if cfg.n_patches:
         from .mesh_contact import mesh_contacts
 
-        d2, n2, p2 = mesh_contacts(walls, state.position, geo.radius, geo.is_sphere, geo.vertices)
+        d2, n2, p2, mesh_overflow = mesh_contacts(
+            walls, state.position, geo.radius, geo.is_sphere, geo.rotation, state.shape_id,
+            params.shapes.features if cfg.has_polyhedra else None)
+        state = state.replace(errors=state.errors | jnp.where(mesh_overflow, ErrorCode.NEIGHBOR_OVERFLOW, 0
+                                                              ).astype(jnp.int32))
         depth = jnp.concatenate([depth, d2], 1)
         normal = jnp.concatenate([normal, n2], 1)
         point = jnp.concatenate([point, p2], 1)
@@ -98,7 +102,7 @@ def wall_stage(cfg: StepConfig, params: SceneParams, state: ParticleState, geo: 
     torque = jnp.sum(jnp.cross(arm, f) + tau_roll, axis=1)
     cf = jnp.sum(jnp.maximum(fn, 0), axis=1)
     n_contacts = jnp.sum(depth > 0, axis=1, dtype=jnp.int32)
-    return force, torque, cf, n_contacts, springs
+    return force, torque, cf, n_contacts, springs, state.errors
 
 
 def _free_rotation(q, omega, inertia, dt):
@@ -163,9 +167,9 @@ def make_step(cfg: StepConfig) -> Callable:
         n_contacts = jnp.zeros(state.capacity, jnp.int32)
         geo = particle_geometry(cfg, params, state)
         if e.walls and cfg.n_walls:
-            f, t, c, n, springs = wall_stage(cfg, params, state, geo)
+            f, t, c, n, springs, errors = wall_stage(cfg, params, state, geo)
             force, torque, cf, n_contacts = force + f, torque + t, cf + c, n_contacts + n
-            state = state.replace(wall_spring=springs)
+            state = state.replace(wall_spring=springs, errors=errors)
         if e.particle_contact:
             from .pairs import pair_stage
 

@@ -1,0 +1,58 @@
+"""Shared helpers of the benchmark scripts: timing (median, compile excluded), machine
+description, and writing a named section of docs/benchmarks.md atomically."""
+from __future__ import annotations
+
+import os
+import platform
+import re
+import statistics
+import time
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+import jax  # noqa: E402
+
+DOC = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "docs", "benchmarks.md")
+
+
+def block(x):
+    return jax.tree_util.tree_map(lambda a: a.block_until_ready() if hasattr(a, "block_until_ready") else a, x)
+
+
+def median_time(fn, *, repeats: int = 5) -> tuple[float, float]:
+    """(compile+first call seconds, median seconds of ``repeats`` further calls)."""
+    t0 = time.perf_counter()
+    block(fn())
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        block(fn())
+        times.append(time.perf_counter() - t0)
+    return first, statistics.median(times)
+
+
+def machine() -> str:
+    dev = jax.devices()[0]
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as fh:
+            names = [line.split(":", 1)[1].strip() for line in fh if line.startswith("model name")]
+        cpu = names[0] if names else cpu
+    except OSError:
+        pass
+    return (f"{dev.platform.upper()} ({getattr(dev, 'device_kind', '')}); host {cpu}, {os.cpu_count()} cores; "
+            f"jax {jax.__version__}; python {platform.python_version()}")
+
+
+def write_section(name: str, body: str) -> None:
+    """Replace (or append) the section ``<!-- name -->...<!-- /name -->`` of docs/benchmarks.md."""
+    start, end = f"<!-- {name} -->", f"<!-- /{name} -->"
+    text = open(DOC).read() if os.path.exists(DOC) else "# Benchmarks\n\nFigures are written by the scripts in `benchmarks/`; each section names its machine.\n"
+    block_text = f"{start}\n{body.strip()}\n{end}"
+    pattern = re.compile(re.escape(start) + ".*?" + re.escape(end), re.S)
+    text = pattern.sub(lambda _: block_text, text) if pattern.search(text) else text.rstrip() + "\n\n" + block_text + "\n"
+    tmp = DOC + ".tmp"
+    with open(tmp, "w") as fh:
+        fh.write(text)
+    os.replace(tmp, DOC)
