@@ -85,3 +85,27 @@ __all__ = [
     "read_probability_csv",
     "unconstrained_lsq_fit",
 ]
+
+# Gradient-based calibration (jax + optax) and simulated impacts (jaxbreak drop tests):
+# imported on first use so that ``import calibration`` stays numpy-only and fast.
+_LAZY = {
+    "calibration.gradient": (
+        "ContactFit", "DropProblem", "PsdFit", "drop_problem", "energies_from_max_cf",
+        "expected_psd", "fit_contact", "fit_probabilities_to_psd",
+        "impact_energies_from_simulation",
+    ),
+    "calibration.simulate": (
+        "calibrate_force_law_simulated", "fragment_shapes", "simulate_impacts",
+        "write_impacts_csv",
+    ),
+}
+__all__ += [name for names in _LAZY.values() for name in names]
+
+
+def __getattr__(name):
+    for module, names in _LAZY.items():
+        if name in names:
+            import importlib
+
+            return getattr(importlib.import_module(module), name)
+    raise AttributeError(f"module 'calibration' has no attribute {name!r}")

@@ -5,6 +5,8 @@
     python -m jaxbreak.calibrate probabilities DATA.csv --breakpoints 14,49 --out MODEL.json
     python -m jaxbreak.calibrate probabilities DATA.csv --auto-breakpoints 2 --out MODEL.json
     python -m jaxbreak.calibrate force-law IMPACTS.csv --out MODEL.json
+    python -m jaxbreak.calibrate force-law --simulate --shape uvsphere --diameters 0.04,0.025 \
+        --velocities 2,5,10 --orientations 1000 --out MODEL.json --impacts-out IMPACTS.csv
 
 Thin: every command calls one documented function of :mod:`calibration`
 (:func:`~calibration.probabilities.calibrate_probabilities`,
@@ -146,8 +148,9 @@ def build_parser() -> argparse.ArgumentParser:
         "force-law", help="fit maxCF = a v per mass and a = A m^b to impacts",
         description="Per mass: median peak force per velocity, a through the origin; then "
         "log-log least squares a = A m^b. Writes force_law into MODEL.json.")
-    pf.add_argument("data", metavar="IMPACTS.csv",
-                    help="mass_kg,velocity_m_s,max_compressive_force_N; one row per impact")
+    pf.add_argument("data", metavar="IMPACTS.csv", nargs="?",
+                    help="mass_kg,velocity_m_s,max_compressive_force_N; one row per impact "
+                    "(omit with --simulate)")
     pf.add_argument("--out", required=True, metavar="MODEL.json",
                     help="model file to update (created as a partial file if absent)")
     pf.add_argument("--fixed-b", type=float, metavar="B", help="fix the exponent b")
@@ -155,6 +158,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "MODEL_force_law.png beside --out)")
     pf.add_argument("--no-plot", action="store_true", help="do not write a figure")
     pf.add_argument("--json", action="store_true", help="print a JSON summary to stdout")
+    from .simulate import add_simulate_arguments  # --simulate and its options
+
+    add_simulate_arguments(pf)
     return p
 
 
@@ -241,6 +247,15 @@ def _run(args) -> tuple[dict, str]:
             min_energy_method=args.min_energy_method, mix=_parse_mix(args.mix),
             plot=_plot_path(args, ".png"), note=args.note)
         return res.summary, _human_probabilities(res)
+    from .simulate import calibrate_force_law_simulated, kwargs_from_args
+
+    sim = kwargs_from_args(args)  # {} without --simulate (and its options rejected then)
+    if sim:
+        res = calibrate_force_law_simulated(out=args.out, plot=_plot_path(args, "_force_law.png"),
+                                            b=args.fixed_b, **sim)
+        return res.summary, _human_force_law(res)
+    if args.data is None:
+        raise ValueError("force-law needs IMPACTS.csv (or --simulate)")
     res = calibrate_force_law(args.data, out=args.out, plot=_plot_path(args, "_force_law.png"),
                               b=args.fixed_b)
     return res.summary, _human_force_law(res)

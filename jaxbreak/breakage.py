@@ -4,10 +4,12 @@ Per particle and step (all vectorised; non-breakable shapes are masked by a shap
 never compared by name):
 
 1. History (Eq. 4): CF(t-2), CF(t-1), maxCF, breakage timer.  New particles start at zero.
-2. Peak detection (Eq. 5): CF(t-2) < CF(t) < CF(t-1) with CF(t-1) at least the minimum
+2. Peak detection (Eq. 5, see the comment in the code): CF(t-1) is a local maximum,
+   CF(t-2) < CF(t-1) >= CF(t), with CF(t-1) at least the minimum
    breakage force F_min = a(m)·v_min, v_min = √(2 E_min) (Eq. 2, Eq. 6).  A peak stores
    maxCF = max(maxCF, CF(t-1)) and (re)starts the breakage timer at ``delay`` steps (§5.2:
    the replacement happens after the impact, so fragments never appear deep inside a wall).
+   The timer counts down only in steps where CF < F_min (the impact is over).
 3. When the timer reaches 1 with maxCF ≠ 0: v = maxCF / a(m) (Eq. 2), E = v²/2 (Eq. 6),
    the replacement probabilities of the particle's size class by linear interpolation
    (Fig. 3, clamped at the end knots), one uniform draw with a key derived from the
@@ -231,10 +233,22 @@ def breakage_stage(cfg, params, state: ParticleState) -> ParticleState:
     cls = t.shape_class[state.shape_id]
     a = t.force_A * state.mass ** t.force_b                              # Eq. 2: maxCF = a v
     f_min = a * jnp.sqrt(2 * t.min_energy[cls])                          # minimum breakage force
-    peak = breakable & (state.cf_prev2 < cf) & (cf < state.cf_prev1) & (state.cf_prev1 >= f_min)  # Eq. 5
+    # Eq. 5 as printed, CF(t-2) < CF(t) < CF(t-1), also demands that the sample after the
+    # peak be higher than the one before it: it misses every peak whose falling flank is
+    # sampled lower than its rising flank, i.e. about half of all peaks, depending on the
+    # sampling phase (a bias towards less breakage).  We follow the physics (as for Eq. 1):
+    # CF(t-1) is a local maximum, CF(t-2) < CF(t-1) >= CF(t).
+    peak = breakable & (state.cf_prev2 < state.cf_prev1) & (cf <= state.cf_prev1) & (state.cf_prev1 >= f_min)
     max_cf = jnp.where(peak, jnp.maximum(state.max_cf, state.cf_prev1), state.max_cf)
     fire = breakable & (state.breakage_timer == 1) & ~peak & (max_cf > 0)
-    timer = jnp.where(peak, bc.delay, jnp.maximum(state.breakage_timer - 1, 0)).astype(jnp.int32)
+    # The timer runs down only while CF is below the minimum breakage force, i.e. once the
+    # impact is over (§3.3: replace after the impact process is completed).  For contacts
+    # shorter than the delay this is the paper's timer; for long (soft) contacts it stops an
+    # early local CF maximum on the rising flank from triggering before the real peak.
+    loaded = cf >= f_min
+    timer = jnp.where(peak, bc.delay, jnp.where(loaded, state.breakage_timer,
+                                                jnp.maximum(state.breakage_timer - 1, 0))).astype(jnp.int32)
+    fire = fire & ~loaded
     state = state.replace(cf_prev2=state.cf_prev1, cf_prev1=cf, max_cf=max_cf, breakage_timer=timer)
     return jax.lax.cond(jnp.any(fire), lambda s, f: _evaluate(s, params, f, bc), lambda s, f: s, state, fire)
 

@@ -188,3 +188,48 @@ def test_scene_without_breakage_traces_no_breakage_code(monkeypatch):
     scene = drop_scene(DropOptions())
     state = scene.make_state(capacity=3, position=[[0, 0, 0.05]])
     jax.make_jaxpr(lambda p, s: make_step(scene.step_config())(p, s, None)[0])(scene.params(), state)
+
+
+def test_peak_detection_catches_every_sampled_peak(library):
+    """A half-sine CF pulse sampled at any phase is detected once, at its sampled maximum.
+
+    (Eq. 5 as printed, CF(t-2) < CF(t) < CF(t-1), would miss about half of these.)"""
+    scene = make_scene(library, delay=3)
+    cfg, params = scene.step_config(), scene.params()
+    n = 40
+    st = armed_state(scene, n, 50.0, capacity=n * 40).replace(
+        max_cf=jnp.zeros(n * 40), breakage_timer=jnp.zeros(n * 40, jnp.int32))
+    a = 810.0 * np.asarray(st.mass[:n]) ** 0.5
+    peak_force = a * math.sqrt(2 * 50.0)
+    phase = np.linspace(0, 1, n, endpoint=False)
+    steps = np.arange(40)
+    pulse = np.clip(np.sin(np.pi * (steps[:, None] - phase[None]) / 30.0), 0, None) * peak_force  # (T, n)
+    pulse[steps >= 30] = 0
+    fn = jax.jit(lambda s: breakage_stage(cfg, params, s))
+    seen = np.zeros(n)
+    for t in range(len(steps)):
+        cf = jnp.zeros(n * 40).at[:n].set(jnp.asarray(pulse[t]))
+        st = fn(st.replace(compressive_force=cf))
+        seen = np.maximum(seen, np.asarray(st.max_cf[:n]))
+        st = st.replace(step=st.step + 1)
+    np.testing.assert_allclose(seen, pulse.max(0), rtol=1e-12)    # every pulse detected at its maximum
+    assert np.all(np.asarray(st.max_cf[:n]) == 0)                   # and evaluated after the delay
+
+
+def test_impact_breakage_frequency_matches_model(library, monkeypatch):
+    """End to end (contacts, peak detection, Eq. 2, Eq. 6, draw): the unbroken fraction of
+    many identical impacts follows the model's probability (binomial, 3.5 sigma)."""
+    import jaxbreak.scenes.impact25 as imp
+
+    monkeypatch.setattr(imp, "default_model", model3)
+    opts = ImpactOptions(velocity=math.sqrt(2 * 50.0), n_particles=36, resolution=5, replicates=2,
+                         size_classes=CLASSES, levels=1, dtype="float32", seed=5)
+    out = run_impact(opts, library=build_library(uv_sphere(0.040, 5, name="25-40"), density=1455.0,
+                                                 size_classes=list(CLASSES), levels=1, seed=3))
+    unbroken = np.array(out["psd_per_replicate"]["25-40"]) * opts.n_particles
+    n = opts.n_particles * opts.replicates
+    # the polyhedron's peak force is a few % below the sphere law used for a(m): E_eff in [0.85 E, E]
+    p_hi = probabilities_at(model3(), 0.85 * 50.0)[0]
+    p_lo = probabilities_at(model3(), 50.0)[0]
+    k = unbroken.sum()
+    assert n * p_lo - 3.5 * math.sqrt(n * p_lo * (1 - p_lo)) <= k <= n * p_hi + 3.5 * math.sqrt(n * p_hi * (1 - p_hi))
