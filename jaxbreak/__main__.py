@@ -123,13 +123,94 @@ def _add_patterns(sub):
     p.set_defaults(func=lambda args: __import__("jaxbreak.patterns", fromlist=["run_cli"]).run_cli(args))
 
 
+def _add_shatter(sub):
+    p = sub.add_parser("shatter", help="the paper's shatter test: ~160 sinter particles dropped 3.8 m onto a steel plate")
+    p.add_argument("--particles", type=_positive_int, default=160)
+    p.add_argument("--height", type=float, default=3.8, help="drop height [m] (the fall is integrated analytically)")
+    p.add_argument("--duration", type=float, default=0.01, help="simulated time after the impact [s]")
+    p.add_argument("--resolution", type=_positive_int, default=8, help="UV-sphere resolution (paper: 18)")
+    p.add_argument("--no-breakage", action="store_true")
+    p.add_argument("--no-particle-contact", action="store_true")
+    p.add_argument("--exact-polyhedra", action="store_true", help="exact SAT for polyhedron pairs (slow)")
+    p.add_argument("--levels", type=_positive_int, default=1)
+    p.add_argument("--stiffness", type=float, default=1e6)
+    p.add_argument("--dt", type=float, default=None)
+    p.add_argument("--dtype", choices=["float32", "float64"], default="float32")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--model", default=None, help="breakage model JSON")
+    p.add_argument("--out", default="shatter.h5", help="HDF5 result file")
+    p.add_argument("--png", default="shatter.png", help="snapshot coloured by particle mass")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_run_shatter)
+
+
+def _run_shatter(args):
+    from .scenes.shatter import ShatterOptions, run_shatter
+
+    _x64(args)
+    out = run_shatter(ShatterOptions(
+        n_particles=args.particles, height=args.height, duration=args.duration, resolution=args.resolution,
+        breakage=not args.no_breakage, particle_contact=not args.no_particle_contact, levels=args.levels,
+        stiffness=args.stiffness, dt=args.dt, dtype=args.dtype, seed=args.seed, model=args.model,
+        exact_polyhedra=args.exact_polyhedra), output=args.out, png=args.png)
+    out.pop("_result", None)
+    out.update(output=args.out, png=args.png)
+    return out
+
+
+def _add_chute(sub):
+    p = sub.add_parser("chute", help="belt conveyor discharging through a transfer chute onto a lower belt")
+    p.add_argument("--mass-flow", type=float, default=20.0, help="feed [kg/s]")
+    p.add_argument("--duration", type=float, default=0.3, help="simulated time [s]")
+    p.add_argument("--shape", choices=["sphere", "uvsphere"], default="sphere")
+    p.add_argument("--resolution", type=_positive_int, default=8)
+    p.add_argument("--stl", action="append", default=[], help="the user's own chute mesh (repeatable)")
+    p.add_argument("--dt", type=float, default=None)
+    p.add_argument("--dtype", choices=["float32", "float64"], default="float32")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="chute.h5")
+    p.add_argument("--png", default="chute.png")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_run_chute)
+
+
+def _run_chute(args):
+    from .scenes.chute import ChuteOptions, run_chute
+
+    _x64(args)
+    out = run_chute(ChuteOptions(mass_flow=args.mass_flow, duration=args.duration, shape=args.shape,
+                                 resolution=args.resolution, walls_stl=tuple(args.stl), dt=args.dt,
+                                 dtype=args.dtype, seed=args.seed), output=args.out, png=args.png)
+    out.pop("_result", None)
+    out.update(output=args.out, png=args.png)
+    return out
+
+
+def _add_bench(sub):
+    p = sub.add_parser("bench", help="throughput benchmark (the scene run with LIGGGHTS/Yade in benchmarks/peers)")
+    p.add_argument("--n", type=_positive_int, default=8000)
+    p.add_argument("--steps", type=_positive_int, default=1000)
+    p.add_argument("--shape", choices=["sphere", "fragment", "uvsphere"], default="sphere")
+    p.add_argument("--dtype", choices=["float32", "float64"], default="float32")
+    p.add_argument("--repeats", type=_positive_int, default=3)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_run_bench)
+
+
+def _run_bench(args):
+    from .scenes.bench import BenchOptions, run_bench
+
+    _x64(args)
+    return run_bench(BenchOptions(n=args.n, steps=args.steps, shape=args.shape, dtype=args.dtype, repeats=args.repeats))
+
+
 def _x64(args):
     if getattr(args, "dtype", None) == "float64":
         import jax
         jax.config.update("jax_enable_x64", True)
 
 
-_EXTRA_COMMANDS = [_add_impact25, _add_patterns]
+_EXTRA_COMMANDS = [_add_impact25, _add_patterns, _add_shatter, _add_chute, _add_bench]
 
 
 def main(argv=None) -> int:

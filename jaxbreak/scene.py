@@ -51,6 +51,7 @@ class StepConfig:
     domain_upper: tuple | None = None
     breakage: object | None = None      # jaxbreak.breakage.BreakageConfig (static part)
     neighbors: object | None = None     # static neighbour-list config (particle contact)
+    exact_polyhedra: bool = True        # polyhedron pairs: exact SAT (True) or face-normal SAT
 
     @property
     def n_walls(self) -> int:
@@ -106,6 +107,9 @@ class Scene:
       dt: time step [s];  gravity: (3,) [m/s^2].
       domain: optional (lower, upper) box; a particle leaving it is an error (ESCAPED).
       allow_large_dt: skip the critical-time-step refusal.
+      exact_polyhedra: polyhedron pairs use the exact separating-axis depth with the
+        intersection-centroid point (True) or the ~100x cheaper face-normal SAT (False; exact
+        for vertex-face and face-face contacts, slightly deeper for edge-edge ones).
     """
 
     shapes: Sequence[ShapeTemplate]
@@ -124,6 +128,7 @@ class Scene:
     class_names: Sequence[str] = ()
     breakage: object | None = None      # jaxbreak.breakage.BreakageSetup
     neighbor_skin: float | None = None
+    exact_polyhedra: bool = True
 
     def __post_init__(self):
         if not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):
@@ -212,7 +217,7 @@ class Scene:
             n_patches=sum(w.kind == "mesh" for w in self.walls) if e.walls else 0,
             domain_lower=lo, domain_upper=hi,
             breakage=self.breakage.config if (e.breakage and self.breakage is not None) else None,
-            neighbors=neighbors,
+            neighbors=neighbors, exact_polyhedra=self.exact_polyhedra,
         )
 
     def params(self) -> SceneParams:

@@ -62,7 +62,7 @@ class _Geometry:
 
 def particle_geometry(cfg: StepConfig, params: SceneParams, state: ParticleState) -> _Geometry:
     shapes = params.shapes
-    rot = quat.to_matrix(state.orientation)
+    rot = quat.to_matrix(state.orientation) if cfg.has_polyhedra else None
     verts = None
     if cfg.has_polyhedra:
         verts = world_vertices(state.position, rot, shapes.vertices[state.shape_id])
@@ -135,7 +135,13 @@ def integrate_stage(cfg: StepConfig, state: ParticleState, force, torque) -> Par
     vel = state.velocity + jnp.where(alive, force / state.mass[:, None], 0) * dt
     pos = state.position + jnp.where(alive, vel, 0) * dt
     q, omega = state.orientation, state.angular_velocity
-    if cfg.effects.rotation:
+    if cfg.effects.rotation and not cfg.has_polyhedra:
+        # spheres only: isotropic inertia, so ω += τ/I Δt and the drift is one exact rotation
+        omega = omega + jnp.where(alive, torque / state.inertia[:, :1], 0) * dt
+        w = jnp.linalg.norm(omega, axis=-1)
+        axis = omega / jnp.where(w > 0, w, 1)[:, None]
+        q = quat.normalize(quat.multiply(quat.from_axis_angle(axis, w * dt), q))
+    elif cfg.effects.rotation:
         rot = quat.to_matrix(q)
         # Δω = R I⁻¹ Rᵀ τ Δt (angular-momentum kick at fixed orientation)
         d_omega = jnp.einsum("cij,cj->ci", rot, jnp.einsum("cji,cj->ci", rot, torque) / state.inertia) * dt

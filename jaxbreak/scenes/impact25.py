@@ -70,35 +70,49 @@ def scene_force_law(stiffness: float, restitution: float) -> tuple[float, float]
     return math.sqrt(stiffness) * mat.hooke_peak_force_factor(zeta), 0.5
 
 
-def impact_scene(opts: ImpactOptions, *, library=None):
-    """(scene, model, force-law source) for the options."""
-    parent = uv_sphere(opts.diameter, opts.resolution, name=opts.size_classes[0])
+def sinter_breakage(*, diameter, density, resolution, size_classes, levels, pattern_seed, explosion_offset,
+                    stiffness, model_path, delay, velocity_factor=None, surface_energy=None, library=None):
+    """(library, model, BreakageSetup, force-law source) of a sinter particle.
+
+    Without a model file the embedded illustrative model is used with the force law of the
+    scene's Hooke stiffness (b = 1/2, A = √k g(ζ), sinter-steel restitution)."""
     if library is None:
-        library = build_library(parent, density=opts.density, size_classes=list(opts.size_classes),
-                                levels=opts.levels, seed=opts.pattern_seed, explosion_offset=opts.explosion_offset)
+        parent = uv_sphere(diameter, resolution, name=size_classes[0])
+        library = build_library(parent, density=density, size_classes=list(size_classes),
+                                levels=levels, seed=pattern_seed, explosion_offset=explosion_offset)
     inter = mat.SHATTER_INTERACTIONS[("sinter", "steel")]
-    if opts.model is None:
-        model = default_model()
-        A, b = scene_force_law(opts.stiffness, inter.restitution)
-        model = dataclasses.replace(model, force_law_A=A, force_law_b=b)
+    if model_path is None:
+        A, b = scene_force_law(stiffness, inter.restitution)
+        model = dataclasses.replace(default_model(), force_law_A=A, force_law_b=b)
         source = "analytic Hooke peak force for the scene's stiffness and sinter-steel restitution"
     else:
-        model = load_model(opts.model)
-        source = f"model file {opts.model}"
-    setup = BreakageSetup(library, model, delay=opts.delay, velocity_factor=opts.velocity_factor,
-                          surface_energy=opts.surface_energy)
+        model = load_model(model_path)
+        source = f"model file {model_path}"
+    setup = BreakageSetup(library, model, delay=delay, velocity_factor=velocity_factor, surface_energy=surface_energy)
+    return library, model, setup, source
+
+
+def auto_dt(kwargs, dt=None, cap=5e-6):
+    """The given dt, or the largest allowed by the scene's time-step check (at most ``cap``)."""
+    if dt is not None:
+        return dt
+    return min(cap, Scene(dt=1e-12, **kwargs).critical_time_step())
+
+
+def impact_scene(opts: ImpactOptions, *, library=None):
+    """(scene, model, force-law source) for the options."""
+    library, model, setup, source = sinter_breakage(
+        diameter=opts.diameter, density=opts.density, resolution=opts.resolution, size_classes=opts.size_classes,
+        levels=opts.levels, pattern_seed=opts.pattern_seed, explosion_offset=opts.explosion_offset,
+        stiffness=opts.stiffness, model_path=opts.model, delay=opts.delay, velocity_factor=opts.velocity_factor,
+        surface_energy=opts.surface_energy, library=library)
     sinter = dataclasses.replace(mat.SINTER, density=opts.density)
     kwargs = dict(shapes=library.templates, materials=[sinter, mat.STEEL], interactions=mat.SHATTER_INTERACTIONS,
                   walls=[plane([0, 0, 0], [0, 0, 1], material=1, name="plate")],
                   effects=Effects(gravity=True, walls=True, particle_contact=False, friction=True, breakage=True),
                   law="hooke", stiffness=opts.stiffness, dtype=opts.dtype, class_names=library.size_classes,
                   breakage=setup)
-    if opts.dt is None:
-        probe = Scene(dt=1e-12, **kwargs)
-        dt = min(5e-6, probe.critical_time_step())
-    else:
-        dt = opts.dt
-    return Scene(dt=dt, **kwargs), model, source
+    return Scene(dt=auto_dt(kwargs, opts.dt), **kwargs), model, source
 
 
 def _grid(n, spacing):

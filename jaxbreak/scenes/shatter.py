@@ -1,0 +1,151 @@
+"""The paper's shatter test (§6, Fig. 8-10): about 160 sinter particles of the 25-40 mm
+fraction (5.7-7.5 kg) held in a box above a steel plate, released by a quick-opening flap,
+falling 3.8 m; Tables 1-2 parameters; dt = 5e-6 s.
+
+The free fall is integrated analytically: every particle starts from rest when the flap
+opens, so (without air drag) the charge falls as a rigid block and reaches the plate with
+v = √(2 g H) in its original arrangement.  The simulation starts there, with the lowest
+particle 2 mm above the plate, which saves the ~0.9 s (176 000 steps) of flight.  Side walls
+around the plate keep the bouncing particles and fragments in the domain; a particle that
+leaves it anyway is an error (ESCAPED), never silently lost.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from .. import materials as mat
+from ..io import snapshot_png
+from ..scene import Effects, Scene
+from ..sensors import psd_fractions, psd_record
+from ..shapes import uv_sphere
+from ..simulate import simulate
+from ..walls import plane
+from .impact25 import DEFAULT_CLASSES, auto_dt, sinter_breakage
+
+__all__ = ["ShatterOptions", "shatter_scene", "run_shatter"]
+
+
+@dataclasses.dataclass(frozen=True)
+class ShatterOptions:
+    n_particles: int = 160
+    height: float = 3.8               # drop height of the flap above the plate [m]
+    duration: float = 0.05            # simulated time after the first impact [s]
+    diameter: float = 0.040
+    density: float = 1455.0
+    resolution: int = 8
+    breakage: bool = True
+    particle_contact: bool = True
+    levels: int = 1
+    delay: int = 75
+    stiffness: float = 1e6
+    dt: float | None = None          # None: the largest step the time-step check allows (<= 5e-6 s, the paper's)
+    dtype: str = "float32"
+    seed: int = 0
+    model: str | None = None
+    capacity: int | None = None
+    plate_half_width: float = 0.5
+    size_classes: tuple = DEFAULT_CLASSES
+    chunk_steps: int = 1000
+    exact_polyhedra: bool = False
+
+    def __post_init__(self):
+        for name in ("height", "duration", "diameter", "density", "stiffness", "plate_half_width"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a positive number, got {v!r}")
+        for name in ("n_particles", "resolution", "levels", "delay", "chunk_steps"):
+            v = getattr(self, name)
+            if int(v) != v or v < 1:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+
+
+def shatter_scene(opts: ShatterOptions):
+    w = opts.plate_half_width
+    top = opts.height + 1.0
+    walls = [plane([0, 0, 0], [0, 0, 1], material=1, name="plate"),
+             plane([-w, 0, 0], [1, 0, 0], material=1, name="x-"), plane([w, 0, 0], [-1, 0, 0], material=1, name="x+"),
+             plane([0, -w, 0], [0, 1, 0], material=1, name="y-"), plane([0, w, 0], [0, -1, 0], material=1, name="y+")]
+    sinter = dataclasses.replace(mat.SINTER, density=opts.density)
+    common = dict(materials=[sinter, mat.STEEL], interactions=mat.SHATTER_INTERACTIONS, walls=walls,
+                  law="hooke", stiffness=opts.stiffness, dtype=opts.dtype, exact_polyhedra=opts.exact_polyhedra,
+                  domain=((-w - 0.05, -w - 0.05, -0.05), (w + 0.05, w + 0.05, top)))
+    effects = Effects(gravity=True, walls=True, particle_contact=opts.particle_contact, friction=True,
+                      rolling_friction=True, breakage=opts.breakage)
+    if opts.breakage:
+        library, model, setup, source = sinter_breakage(
+            diameter=opts.diameter, density=opts.density, resolution=opts.resolution,
+            size_classes=opts.size_classes, levels=opts.levels, pattern_seed=opts.seed, explosion_offset=0.0,
+            stiffness=opts.stiffness, model_path=opts.model, delay=opts.delay)
+        kwargs = dict(common, shapes=library.templates, effects=effects, class_names=library.size_classes,
+                      breakage=setup)
+        extra = {"force_law": {"A": model.force_law_A, "b": model.force_law_b, "source": source},
+                 "model_provenance": model.provenance}
+    else:
+        kwargs = dict(common, shapes=[uv_sphere(opts.diameter, opts.resolution, name=opts.size_classes[0],
+                                                size_class=opts.size_classes[0])],
+                      effects=effects, class_names=tuple(opts.size_classes))
+        extra = {}
+    return Scene(dt=auto_dt(kwargs, opts.dt), **kwargs), extra
+
+
+def _charge(opts: ShatterOptions, rng):
+    """Particle centres of the charge in the box: a jittered lattice, lowest 2 mm above the plate."""
+    side = math.ceil(math.sqrt(opts.n_particles / 4))
+    spacing = 1.08 * opts.diameter
+    layers = math.ceil(opts.n_particles / side**2)
+    ijk = np.array([(i, j, k) for k in range(layers) for i in range(side) for j in range(side)][:opts.n_particles], float)
+    pos = (ijk - [(side - 1) / 2, (side - 1) / 2, 0]) * spacing
+    pos += rng.uniform(-0.002, 0.002, pos.shape)
+    pos[:, 2] += -pos[:, 2].min() + opts.diameter / 2 + 0.002
+    return pos
+
+
+def run_shatter(opts: ShatterOptions, *, output: str | None = None, png: str | None = None, progress=None) -> dict:
+    from ..quaternion import random_np
+
+    scene, extra = shatter_scene(opts)
+    rng = np.random.default_rng(opts.seed)
+    pos = _charge(opts, rng)
+    n = len(pos)
+    v_impact = math.sqrt(2 * 9.81 * opts.height)
+    if opts.capacity is not None:
+        capacity = opts.capacity
+    elif opts.breakage:
+        capacity = n * int(scene.breakage._np["n_fragments"].max()) + n
+    else:
+        capacity = n
+    state = scene.make_state(capacity=capacity, position=pos, velocity=[0, 0, -v_impact],
+                             orientation=random_np(rng, n), seed=opts.seed)
+    n_steps = int(math.ceil(opts.duration / scene.dt))
+    summary = {"scene": "shatter", "n_particles": n, "drop_height_m": opts.height,
+               "impact_velocity_m_s": v_impact, "specific_energy_J_per_kg": 0.5 * v_impact**2,
+               "dt_s": scene.dt, "steps": n_steps, "duration_s": opts.duration, "capacity": capacity,
+               "dtype": opts.dtype, "breakage": opts.breakage, "particle_contact": opts.particle_contact,
+               "resolution": opts.resolution, **extra}
+    record = psd_record if opts.breakage else None
+    kw = {"record": record} if record is not None else {}
+    res = simulate(scene, state, n_steps, chunk_steps=opts.chunk_steps, sample_every=opts.chunk_steps,
+                   progress=progress, **kw)
+    final = res.state
+    alive = np.asarray(final.alive)
+    mass = np.asarray(final.mass, np.float64)[alive]
+    summary.update(mass_initial_kg=float(np.sum(np.asarray(state.mass, np.float64)[np.asarray(state.alive)])),
+                   mass_final_kg=float(mass.sum()), n_final=int(alive.sum()),
+                   n_breakage_events=int(final.breakage_events),
+                   kinetic_energy_final_J=float(res.records["kinetic_energy"][-1]),
+                   kinetic_energy_max_J=float(np.max(res.records["kinetic_energy"])),
+                   max_height_final_m=float(np.asarray(final.position)[alive, 2].max()))
+    if opts.breakage:
+        psd = psd_fractions(np.asarray(res.records["class_mass"])[-1])
+        summary["psd"] = dict(zip(scene.class_names, psd.tolist()))
+    if output is not None:
+        from ..io import write_result
+        write_result(output, res, summary=summary, scene=scene)
+    if png is not None:
+        snapshot_png(png, final.position, final.mass, final.alive, title=f"shatter t = {float(final.time):.3f} s",
+                     mass_max=opts.density * scene.shapes[0].volume)
+    summary["_result"] = res
+    return summary
