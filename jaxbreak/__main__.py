@@ -160,8 +160,8 @@ def _run_shatter(args):
 
 def _add_chute(sub):
     p = sub.add_parser("chute", help="belt conveyor discharging through a transfer chute onto a lower belt")
-    p.add_argument("--mass-flow", type=float, default=20.0, help="feed [kg/s]")
-    p.add_argument("--duration", type=float, default=0.3, help="simulated time [s]")
+    p.add_argument("--mass-flow", type=float, default=10.0, help="feed [kg/s]")
+    p.add_argument("--duration", type=float, default=1.0, help="simulated time [s]")
     p.add_argument("--shape", choices=["sphere", "uvsphere"], default="sphere")
     p.add_argument("--resolution", type=_positive_int, default=8)
     p.add_argument("--stl", action="append", default=[], help="the user's own chute mesh (repeatable)")

@@ -53,6 +53,10 @@ def plane_contacts(walls, position, radius, is_sphere, vertices=None):
     rel = point - c[None]
     inside = (jnp.abs(jnp.einsum("cpk,pk->cp", rel, walls.plane_u)) <= walls.plane_half[None, :, 0]) & \
              (jnp.abs(jnp.einsum("cpk,pk->cp", rel, walls.plane_v)) <= walls.plane_half[None, :, 1])
+    # A bounded rectangle is a one-sided plate: a particle whose centroid is behind it (below
+    # a belt, say) does not touch it (an infinite plane stays a half-space: nothing may pass).
+    bounded = jnp.isfinite(walls.plane_half[None, :, 0]) | jnp.isfinite(walls.plane_half[None, :, 1])
+    inside = inside & ~(bounded & (height < 0))
     depth = jnp.where(inside, depth, -jnp.ones_like(depth))
     normal = jnp.broadcast_to(n[None], point.shape)
     return depth, normal, point

@@ -110,8 +110,8 @@ def face_sat_contact(fa, fb):
     tol = 1e-3 * jnp.maximum(jnp.max(pa[:, k]) - jnp.min(pa[:, k]), 1e-30) + jnp.maximum(depth, 0)
     wa = (pa[:, k] >= jnp.max(pa[:, k]) - tol) & fa["vertex_mask"]
     wb = (pb[:, k] <= jnp.min(pb[:, k]) + tol) & fb["vertex_mask"]
-    ca = jnp.sum(jnp.where(wa[:, None], va, 0), 0) / jnp.maximum(jnp.sum(wa), 1)
-    cb = jnp.sum(jnp.where(wb[:, None], vb, 0), 0) / jnp.maximum(jnp.sum(wb), 1)
+    ca = jnp.sum(jnp.where(wa[:, None], va, 0), 0) / jnp.maximum(jnp.sum(wa, dtype=va.dtype), 1)
+    cb = jnp.sum(jnp.where(wb[:, None], vb, 0), 0) / jnp.maximum(jnp.sum(wb, dtype=vb.dtype), 1)
     return depth, n, 0.5 * (ca + cb)
 
 

@@ -223,6 +223,7 @@ class SimulationResult:
     frames: dict
     n_steps: int
     nbrs: object = None
+    reallocations: int = 0
 
 
 @functools.lru_cache(maxsize=64)
@@ -250,7 +251,7 @@ def run_steps(cfg: StepConfig, params: SceneParams, state: ParticleState, n_step
 def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: int = 2000,
              sample_every: int | None = None, record: Callable = default_record, progress: bool | None = None,
              throw: bool = True, output: str | None = None, summary: dict | None = None,
-             params: SceneParams | None = None) -> SimulationResult:
+             params: SceneParams | None = None, max_neighbors: int | None = None) -> SimulationResult:
     """Run ``n_steps`` steps of ``scene`` from ``state``.
 
     Args:
@@ -263,6 +264,8 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
       progress: tqdm bar over chunks (default: when more than 10 chunks).
       throw: raise :class:`SimulationError` on a sticky error bit (else return, bits set).
       output: HDF5 path for frames + records + summary (written atomically).
+      max_neighbors: initial neighbour-list width K (default: measured on ``state``); the
+        runner doubles it and re-runs the chunk whenever the list overflows.
     """
     if int(n_steps) != n_steps or n_steps < 0:
         raise ValueError(f"n_steps must be a non-negative integer, got {n_steps!r}")
@@ -275,7 +278,7 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
     if scene.effects.particle_contact:
         from .pairs import allocate_pairs
 
-        nbrs = allocate_pairs(scene, params, state)
+        nbrs = allocate_pairs(scene, params, state, max_neighbors=max_neighbors)
     chunk_steps = int(min(chunk_steps, max(n_steps, 1)))
     n_chunks = math.ceil(n_steps / chunk_steps) if n_steps else 0
     if sample_every is not None:
@@ -291,6 +294,7 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
         bar = tqdm(total=n_steps, unit="step", desc="jaxbreak")
     done = 0
     k = 0
+    reallocations = 0
     while done < n_steps:
         n = min(chunk_steps, n_steps - done)
         cfg = scene.step_config(neighbors=None if nbrs is None else nbrs.config)
@@ -302,6 +306,7 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
             if bool(overflowed(new_nbrs)):
                 # Re-run the chunk with a larger list: a missed contact is never silent.
                 nbrs = reallocate_pairs(scene, params, state, nbrs)
+                reallocations += 1
                 continue
         state, nbrs = new_state, new_nbrs
         errors = int(state.errors)
@@ -322,7 +327,8 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
         bar.close()
     rec_all = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, 0), *records) if records else {}
     frame_all = {key: np.stack([f[key] for f in frames]) for key in frames[0]}
-    result = SimulationResult(state=state, records=rec_all, frames=frame_all, n_steps=done, nbrs=nbrs)
+    result = SimulationResult(state=state, records=rec_all, frames=frame_all, n_steps=done, nbrs=nbrs,
+                              reallocations=reallocations)
     if output is not None:
         from .io import write_result
 

@@ -69,7 +69,8 @@ def plane(point, normal, *, material: int = 0, velocity=(0, 0, 0), name: str = "
 
 def rectangle(center, normal, u_axis, half_extents, *, material: int = 0, velocity=(0, 0, 0),
               name: str = "rectangle") -> Wall:
-    """A bounded one-sided rectangle: contacts whose point projects outside are ignored."""
+    """A bounded one-sided rectangle: contacts whose point projects outside, and particles
+    whose centroid is behind it, are ignored (a belt seen from below does not push)."""
     n = _unit(normal, "normal")
     u = np.asarray(u_axis, np.float64) - (np.asarray(u_axis, np.float64) @ n) * n
     u = _unit(u, "u_axis (must not be parallel to normal)")

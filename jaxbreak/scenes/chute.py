@@ -30,8 +30,8 @@ TABLE5_CHUTE = {0.025: 0.182, 0.040: 0.703, 0.050: 0.115}
 
 @dataclasses.dataclass(frozen=True)
 class ChuteOptions:
-    mass_flow: float = 20.0           # kg/s fed by the upper belt
-    duration: float = 0.5             # simulated time [s]
+    mass_flow: float = 10.0           # kg/s fed by the upper belt
+    duration: float = 1.0             # simulated time [s]
     belt_speed: float = 1.5           # m/s (both belts)
     drop_height: float = 1.6          # upper belt surface above the lower belt [m]
     shape: str = "sphere"             # sphere | uvsphere
