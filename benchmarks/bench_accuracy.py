@@ -16,7 +16,7 @@ def main():
 
     rows = []
     for dtype in ("float32", "float64"):
-        for spc in (10, 20, 50, 100, 200, 500, 1000, 2000):
+        for spc in (20, 50, 100, 200, 500, 1000, 2000):
             opts = DropOptions(restitution=0.43, friction=0.0, gravity=False, dtype=dtype, steps_per_contact=spc,
                                orientations=64)
             run_drop(opts)                       # compile

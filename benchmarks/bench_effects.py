@@ -16,17 +16,20 @@ def main(steps=2000):
     from jaxbreak.breakage import BreakageSetup
     from jaxbreak.scene import Effects
     from jaxbreak.scenes.drop import DropOptions, drop_scene
-    from jaxbreak.scenes.impact25 import sinter_breakage
     from jaxbreak.pairs import allocate_pairs
     from jaxbreak.simulate import run_steps
 
-    lib, model, setup, _ = sinter_breakage(diameter=0.04, density=1455.0, resolution=8,
-                                           size_classes=("25-40", "16-25", "10-16"), levels=1, pattern_seed=0,
-                                           explosion_offset=0.0, stiffness=1e6, model_path=None, delay=75)
     import jaxbreak.breakage_model as bm
-    model3 = bm.BreakageModel(size_classes=("25-40", "16-25", "10-16"), initial_class="25-40",
+    from jaxbreak.patterns import build_library
+    from jaxbreak.scenes.impact25 import scene_force_law
+    from jaxbreak.shapes import uv_sphere
+
+    classes = ("25-40", "16-25", "10-16")
+    lib = build_library(uv_sphere(0.04, 8, name="25-40"), density=1455.0, size_classes=list(classes))
+    A, b = scene_force_law(1e6, 0.43)
+    model3 = bm.BreakageModel(size_classes=classes, initial_class="25-40",
                               knots_J_per_kg=np.array([4.0, 112.5]), probabilities=np.array([[1, 0, 0], [0.5, 0.3, 0.2]]),
-                              min_energy_J_per_kg=4.0, force_law_A=model.force_law_A, force_law_b=0.5)
+                              min_energy_J_per_kg=4.0, force_law_A=A, force_law_b=b)
     setup = BreakageSetup(lib, model3)
     base = drop_scene(DropOptions(shape="uvsphere", resolution=8, dt=2e-6), lib.templates[0])
     full = dataclasses.replace(base, shapes=lib.templates, breakage=setup, class_names=lib.size_classes,
