@@ -90,7 +90,9 @@ def hooke_peak_force_factor(zeta, *, force: str = "total"):
     if force == "spring":
         g = np.exp(-z / s * theta)  # theta = atan(s / zeta)
     elif force == "total":
-        g = np.where(z < 0.5, np.exp(-z / s * (3.0 * theta - math.pi)), 2.0 * z)
+        from jaxbreak.materials import hooke_peak_force_factor as total_peak_factor
+
+        g = np.asarray(total_peak_factor(z))
     else:
         raise ValueError(f"force must be 'total' or 'spring'; got {force!r}")
     return float(g) if g.ndim == 0 else g

@@ -125,25 +125,19 @@ def damping_ratio_from_restitution(e):
     return -log_e / jnp.sqrt(log_e * log_e + jnp.pi**2)
 
 
-def hooke_peak_force_factor(zeta: float) -> float:
-    """g(ζ) with F_peak = v √(k m) g(ζ) for spring+dashpot force of a damped oscillator.
+def hooke_peak_force_factor(zeta):
+    """g(ζ) with F_peak = v √(k m) g(ζ): peak of the spring + dashpot force k x + c ẋ of a
+    damped oscillator started at x = 0 with velocity v (numpy, any shape).
 
-    Derivation: x = (v/ω_d) e^{−ζω t} sin(ω_d t); F = k x + c ẋ.  dF/dt = 0 gives
-    tan(ω_d t*) = √(1−ζ²)(1−4ζ²) / (ζ(3−4ζ²)); g = F(t*)/(v√(km)).  For ζ >= 1/2 the force
-    is largest at t = 0 (the dashpot alone: g = 2ζ).
+    With x = (v/ω_d) e^{−ζω t} sin(ω_d t), dF/dt = 0 at tan(ω_d t*) = √(1−ζ²)(1−4ζ²)/(ζ(3−4ζ²)),
+    which simplifies to g = exp(−ζ (3θ − π)/√(1−ζ²)), θ = arccos ζ, for ζ < 1/2; for ζ >= 1/2
+    the force is largest at t = 0 (the dashpot alone), g = 2ζ.  Checked against an ODE
+    solve in tests/test_drop.py.
     """
-    zeta = float(zeta)
-    if zeta == 0.0:
-        return 1.0
-    if zeta >= 0.5:
-        return 2.0 * zeta
-    s = math.sqrt(1.0 - zeta * zeta)
-    phase = math.atan2(s * (1.0 - 4.0 * zeta * zeta), zeta * (3.0 - 4.0 * zeta * zeta))
-    decay = math.exp(-zeta * phase / s)
-    # F/(v sqrt(km)) = e^{-ζφ/s} [ sin φ / s * (1 - 2ζ²) ... ] written out:
-    x = decay * math.sin(phase) / s              # k x / (v sqrt(km))
-    xdot = decay * (math.cos(phase) - zeta / s * math.sin(phase))
-    return max(x + 2.0 * zeta * xdot, 2.0 * zeta)
+    z = np.asarray(zeta, np.float64)
+    s = np.sqrt(np.maximum(1.0 - z * z, 1e-300))
+    g = np.where(z < 0.5, np.exp(-z / s * (3.0 * np.arccos(np.minimum(z, 1.0)) - math.pi)), 2.0 * z)
+    return float(g) if g.ndim == 0 else g
 
 
 def _restitution_ode(law: str, coefficient: float) -> float:
