@@ -42,17 +42,49 @@ def test_shatter_settles_on_the_plate_without_energy_gain(dtype):
     assert int(res.records["n"].min()) == len(pos)
 
 
-def test_shatter_with_breakage_conserves_mass(tmp_path):
-    """The shatter scene with breakage (a 3-class model): total mass exact (float64), the
-    PSD sums to one, the HDF5 output and the PNG snapshot are written."""
+def three_class_model(tmp_path):
     model = BreakageModel(size_classes=("25-40", "16-25", "10-16"), initial_class="25-40",
                           knots_J_per_kg=np.array([4.0, 20.0, 100.0]),
                           probabilities=np.array([[1.0, 0, 0], [0.2, 0.5, 0.3], [0.0, 0.5, 0.5]]),
                           min_energy_J_per_kg=4.0, force_law_A=810.2, force_law_b=0.5)
     path = tmp_path / "m3.json"
     save_model(model, path)
+    return str(path)
+
+
+def test_overlapping_fragments_stay_finite(tmp_path):
+    """Negative explosion offset (fragments start overlapping, pushed apart by the pair
+    contacts) in float32: finite, no particle lost, energy bounded."""
+    opts = ShatterOptions(n_particles=6, height=3.8, resolution=4, breakage=True, dtype="float32",
+                          duration=0.0016, model=three_class_model(tmp_path), size_classes=("25-40", "16-25", "10-16"),
+                          chunk_steps=300, explosion_offset=-0.0005)
+    out = run_shatter(opts)
+    res = out["_result"]
+    assert out["n_breakage_events"] >= 1
+    alive = np.asarray(res.state.alive)
+    assert np.all(np.isfinite(np.asarray(res.state.position)[alive]))
+    assert out["kinetic_energy_max_J"] < 3 * res.records["kinetic_energy"][0]
+    assert out["mass_final_kg"] == pytest.approx(out["mass_initial_kg"], rel=1e-6)
+
+
+def test_calibrated_model_file_runs_in_the_simulator(tmp_path):
+    import calibration
+    from jaxbreak.scenes.impact25 import ImpactOptions, run_impact
+
+    path = tmp_path / "fitted.json"
+    calibration.calibrate_probabilities(calibration.example_csv_path(), out=path, breakpoints=[14, 49],
+                                        min_energy=4.0)
+    out = run_impact(ImpactOptions(velocity=12.0, model=str(path), n_particles=4, resolution=4))
+    fitted = json.loads(path.read_text())
+    assert out["force_law"]["A"] == pytest.approx(fitted["force_law"]["A"])
+    assert sum(v["mean"] for v in out["psd"].values()) == pytest.approx(1.0, abs=1e-6)
+
+
+def test_shatter_with_breakage_conserves_mass(tmp_path):
+    """The shatter scene with breakage (a 3-class model): total mass exact (float64), the
+    PSD sums to one, the HDF5 output and the PNG snapshot are written."""
     opts = ShatterOptions(n_particles=6, height=3.8, resolution=4, breakage=True, dtype="float64",
-                          duration=0.0015, model=str(path), size_classes=("25-40", "16-25", "10-16"),
+                          duration=0.0015, model=three_class_model(tmp_path), size_classes=("25-40", "16-25", "10-16"),
                           chunk_steps=300)
     out = run_shatter(opts, output=str(tmp_path / "s.h5"), png=str(tmp_path / "s.png"))
     assert out["n_breakage_events"] >= 1

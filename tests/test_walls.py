@@ -78,3 +78,26 @@ def test_mesh_walls_from_file_and_validation(tmp_path):
         plane([0, 0, 0], [0, 0, 1], velocity=[0, 0, 1.0])
     with pytest.raises(ValueError, match="normal"):
         plane([0, 0, 0], [0, 0, 0])
+
+
+def test_rolling_friction_decelerates_a_rolling_sphere():
+    """Constant rolling-resistance torque μ_r R F_n on a sphere rolling without slip:
+    dv/dt = −(5/7) μ_r g (independent reference: rigid-body equations)."""
+    mu_r = 0.05
+    inter = {("particle", "steel"): mat.Interaction(0.5, 0.8, mu_r, stiffness=1e6)}
+    p = mat.Material("particle", 1455.0, 0.25, 1e7)
+    scene = Scene(shapes=[sphere(0.04)], materials=[p, mat.STEEL], interactions=inter,
+                  walls=[plane([0, 0, 0], [0, 0, 1], material=1)],
+                  effects=Effects(gravity=True, friction=True, rolling_friction=True), stiffness=1e6, dt=1e-5,
+                  dtype="float64")
+    m = sphere(0.04).mass(1455.0)
+    z0 = 0.02 - m * 9.81 / 1e6                     # resting overlap
+    v0 = 1.0
+    st = scene.make_state(capacity=1, position=[[0, 0, z0]], velocity=[[v0, 0, 0]],
+                          angular_velocity=[[0, v0 / 0.02, 0]])    # rolling: ω = v / R
+    steps = 20000                                  # 0.2 s: v drops by (5/7) μ_r g t = 0.07 m/s
+    _, _, r = run_steps(scene.step_config(), scene.params(), st, steps, record=rec)
+    vx = np.asarray(r["vx"])
+    t = np.arange(1, steps + 1) * scene.dt
+    slope = np.polyfit(t[steps // 4:], vx[steps // 4:], 1)[0]
+    assert slope == pytest.approx(-5 / 7 * mu_r * 9.81, rel=0.03)

@@ -67,7 +67,8 @@ def bench_scene(opts: BenchOptions):
     scene = Scene(shapes=[_shape(opts.shape)], materials=[s, wall], interactions=inter, walls=walls,
                   effects=Effects(gravity=True, walls=True, particle_contact=True, friction=True),
                   law="hooke", stiffness=1e7, dt=5e-6, dtype=opts.dtype,
-                  domain=((-0.1, -0.1, -0.1), (L + 0.1, L + 0.1, n_side * spacing + 2.0)), neighbor_skin=0.004)
+                  domain=((-0.1, -0.1, -0.1), (L + 0.1, L + 0.1, n_side * spacing + 2.0)), neighbor_skin=0.004,
+                  exact_polyhedra=False)
     rng = np.random.default_rng(opts.seed)
     g = (np.arange(n_side) + 0.5) * spacing
     pos = np.stack(np.meshgrid(g, g, g + 0.001, indexing="ij"), -1).reshape(-1, 3)

@@ -50,6 +50,7 @@ class ShatterOptions:
     size_classes: tuple = DEFAULT_CLASSES
     chunk_steps: int = 1000
     exact_polyhedra: bool = False
+    explosion_offset: float = 0.0     # [m]; negative: fragments start overlapping (§3.3)
 
     def __post_init__(self):
         for name in ("height", "duration", "diameter", "density", "stiffness", "plate_half_width"):
@@ -77,7 +78,8 @@ def shatter_scene(opts: ShatterOptions):
     if opts.breakage:
         library, model, setup, source = sinter_breakage(
             diameter=opts.diameter, density=opts.density, resolution=opts.resolution,
-            size_classes=opts.size_classes, levels=opts.levels, pattern_seed=opts.seed, explosion_offset=0.0,
+            size_classes=opts.size_classes, levels=opts.levels, pattern_seed=opts.seed,
+            explosion_offset=opts.explosion_offset,
             stiffness=opts.stiffness, model_path=opts.model, delay=opts.delay)
         kwargs = dict(common, shapes=library.templates, effects=effects, class_names=library.size_classes,
                       breakage=setup)
