@@ -20,9 +20,8 @@ def main():
             opts = DropOptions(restitution=0.43, friction=0.0, gravity=False, dtype=dtype, steps_per_contact=spc,
                                orientations=64)
             run_drop(opts)                       # compile
-            t0 = time.perf_counter()
             out = run_drop(opts)
-            wall = time.perf_counter() - t0
+            wall = out["compute_s"]
             ref = analytic_hooke(stiffness=opts.stiffness, mass=out["mass_kg"], restitution=0.43, velocity=opts.velocity)
             rows.append({"dtype": dtype, "steps_per_contact": spc, "dt_s": out["dt_s"],
                          "restitution_error": out["restitution"] / 0.43 - 1,
@@ -30,10 +29,10 @@ def main():
                          "contact_time_error": out["contact_time_s"] / ref["contact_time_s"] - 1,
                          "wall_s_per_64_drops": wall})
             print(json.dumps(rows[-1]))
-    table = ["| dtype | steps per contact | dt [s] | restitution error | peak-force error | contact-time error | wall s (64 drops, vmapped) |",
+    table = ["| dtype | steps per contact | dt [s] | restitution error | peak-force error | contact-time error | compute s (64 drops, vmapped) |",
              "| --- | --- | --- | --- | --- | --- | --- |"]
     table += [f"| {r['dtype']} | {r['steps_per_contact']} | {r['dt_s']:.2e} | {r['restitution_error']:+.2e} | "
-              f"{r['peak_force_error']:+.2e} | {r['contact_time_error']:+.2e} | {r['wall_s_per_64_drops']:.3f} |" for r in rows]
+              f"{r['peak_force_error']:+.2e} | {r['contact_time_error']:+.2e} | {r['wall_s_per_64_drops']:.2e} |" for r in rows]
     write_section("accuracy", f"""
 ## What accuracy costs in time
 
@@ -43,10 +42,11 @@ Machine: {machine()}.
 
 {chr(10).join(table)}
 
-The leapfrog error falls as 1/(steps per contact) for the restitution (the dashpot sees the
-half-step velocity) and the contact time is resolved to one step; about 200 steps per contact keep
-all three within 1 %, which the scene time-step check (0.2 of the critical step, ~10 steps per
-contact) does not guarantee on its own: the check is about stability, accuracy is this table.
+Read: from about 100-200 steps per contact all three errors are below 1 %; the drop test's
+default (1000 steps per contact) is at the 1e-4 to 5e-4 level (peak sampling and one-step
+contact-time resolution).  The wall time is that of the compiled, vmapped batch (compile
+excluded).  The scene time-step check (0.2 of the critical step, ~10 steps per contact) is about
+stability; accuracy is this table, and float32 costs nothing in accuracy here.
 """)
 
 

@@ -31,8 +31,12 @@ def main(steps=2000):
                               knots_J_per_kg=np.array([4.0, 112.5]), probabilities=np.array([[1, 0, 0], [0.5, 0.3, 0.2]]),
                               min_energy_J_per_kg=4.0, force_law_A=A, force_law_b=b)
     setup = BreakageSetup(lib, model3)
-    base = drop_scene(DropOptions(shape="uvsphere", resolution=8, dt=2e-6), lib.templates[0])
+    base = drop_scene(DropOptions(shape="uvsphere", resolution=8, dt=2e-6), lib.templates[0].replace(size_class=None))
+    from jaxbreak.materials import Interaction
+
+    pp = {("particle", "particle"): Interaction(0.75, 0.62, 0.5, stiffness=1e6)}
     full = dataclasses.replace(base, shapes=lib.templates, breakage=setup, class_names=lib.size_classes,
+                               interactions={**base.interactions, **pp}, exact_polyhedra=False,
                                effects=Effects(gravity=True, walls=True, particle_contact=True, friction=True,
                                                rolling_friction=True, rotation=True, breakage=True))
     out = {}
@@ -56,7 +60,8 @@ Machine: {machine()}.
 | {names[0]} | {out[names[0]]['us_per_step']:.1f} | {out[names[0]]['compile_s']:.1f} |
 | {names[1]} | {out[names[1]]['us_per_step']:.1f} | {out[names[1]]['compile_s']:.1f} |
 
-The full-featured step costs **{ratio:.1f}x** the drop step for the same particle; the drop step's trace
+The full-featured step (polyhedron pairs with the fast face-normal SAT; the exact SAT with the
+intersection point costs ~16 ms per pair of these 98-vertex shapes) costs **{ratio:.1f}x** the drop step for the same particle; the drop step's trace
 contains no neighbour list, pair contact or breakage code at all (tested in `tests/test_dynamics.py`).
 """)
 

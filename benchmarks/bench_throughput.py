@@ -50,7 +50,7 @@ def main():
     args = ap.parse_args()
     from jaxbreak.scenes.bench import BenchOptions, run_bench
 
-    cases = [("sphere", 1000, 1000), ("sphere", 8000, 1000), ("fragment", 1000, 200), ("uvsphere", 125, 50)]
+    cases = [("sphere", 1000, 1000), ("sphere", 8000, 1000), ("fragment", 1000, 100), ("uvsphere", 125, 20)]
     if args.quick:
         cases = [("sphere", 1000, 100), ("fragment", 125, 20)]
     ours = []

@@ -7,6 +7,7 @@ maxCF = a·v (Eq. 2).  The summary carries everything needed to check the result
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -144,18 +145,25 @@ def run_drop(opts: DropOptions, *, shape: ShapeTemplate | None = None, return_re
                                velocity=[[0.0, 0.0, -opts.velocity]], orientation=q[None], seed=opts.seed)
               for q in qs]
     batch = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
-    cfg = scene.step_config()
-    params = scene.params()
+    import time
 
-    def one(state):
-        return run_steps(cfg, params, state, n_steps, record=drop_record)[2]
-
-    rec = jax.tree_util.tree_map(np.asarray, jax.jit(jax.vmap(one))(batch))
+    fn, params = _batched_drop(scene.step_config(), n_steps), scene.params()
+    t0 = time.perf_counter()
+    rec = jax.tree_util.tree_map(np.asarray, fn(params, batch))
+    compute_s = time.perf_counter() - t0
     per = [_summarise(rec["cf"][i], rec["vz"][i], rec["contacts"][i], scene.dt, opts.velocity) for i in range(n)]
     summary = _drop_summary(opts, scene, shape, m, per, n_steps)
+    summary["compute_s"] = compute_s   # the compiled batch (includes compilation on a first call)
     if return_records:
         return summary, rec
     return summary
+
+
+@functools.lru_cache(maxsize=32)
+def _batched_drop(cfg, n_steps):
+    """One compiled, vmapped drop run per (step config, length): reused across calls."""
+    return jax.jit(jax.vmap(lambda params, state: run_steps(cfg, params, state, n_steps, record=drop_record)[2],
+                            in_axes=(None, 0)))
 
 
 def _summarise(cf, vz, contacts, dt, v_in):
