@@ -79,8 +79,12 @@ def overflowed(pstate: PairState):
 
 def _rematch(spring, old_partner, new_idx, sentinel):
     """Springs of the old rows moved to the same partners in the new rows (else zero)."""
-    match = (old_partner[:, None, :] == new_idx[:, :, None]) & (new_idx[:, :, None] < sentinel)
-    return jnp.einsum("ckl,cld->ckd", match.astype(spring.dtype), spring)
+    # gather, not a batched (K x K) matmul: XLA CPU runs tiny batched matmuls very slowly
+    match = (old_partner[:, None, :] == new_idx[:, :, None]) & (new_idx[:, :, None] < sentinel)   # (C, K, K)
+    where = jnp.argmax(match, axis=2)
+    found = jnp.any(match, axis=2)
+    moved = jnp.take_along_axis(spring, where[..., None], axis=1)
+    return jnp.where(found[..., None], moved, 0)
 
 
 def _pad(x):
