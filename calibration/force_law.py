@@ -67,8 +67,9 @@ def hooke_damping_ratio(restitution: float) -> float:
     e = float(restitution)
     if not (math.isfinite(e) and 0.0 < e <= 1.0):
         raise ValueError(f"restitution must be in (0, 1]; got {restitution!r}")
-    le = math.log(e)
-    return -le / math.sqrt(le * le + math.pi**2)
+    from jaxbreak.materials import damping_ratio_from_restitution
+
+    return float(damping_ratio_from_restitution(np.float64(e)))
 
 
 def hooke_peak_force_factor(zeta, *, force: str = "total"):

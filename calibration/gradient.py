@@ -67,6 +67,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from .data import positive_number as _positive_float
+
 __all__ = [
     "MIN_RESOLVED_RESTITUTION",
     "ContactFit",
@@ -115,16 +117,6 @@ def _positive_int(value, name: str) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value <= 0:
         raise ValueError(f"{name} must be a positive integer; got {value!r}")
     return int(value)
-
-
-def _positive_float(value, name: str) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a positive number; got {value!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise ValueError(f"{name} must be a positive finite number; got {value!r}")
-    return v
 
 
 def _learning_rate(lr, name: str = "learning_rate"):

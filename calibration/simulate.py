@@ -37,10 +37,11 @@ gives ``a`` for every shape.
 from __future__ import annotations
 
 import dataclasses
-import math
 import os
 
 import numpy as np
+
+from .data import positive_number as _positive
 
 __all__ = [
     "SIMULATION_DEFAULTS",
@@ -65,16 +66,6 @@ SIMULATION_DEFAULTS = {
     "gravity": False,
     "steps_per_contact": 1000,
 }
-
-
-def _positive(value, name: str) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a positive number; got {value!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise ValueError(f"{name} must be a positive finite number; got {value!r}")
-    return v
 
 
 def _positive_list(values, name: str) -> list[float]:

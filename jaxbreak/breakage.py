@@ -153,8 +153,6 @@ class BreakageSetup:
         self._knots, self._probs, self._min_e = class_tables(self.model, self.library.size_classes)
         self._new_surface = _new_surface_areas(self.library, self._np)
 
-    fragment_shapes = ()
-
     @property
     def shapes(self):
         return self.library.templates
@@ -168,10 +166,6 @@ class BreakageSetup:
         corr = "factor" if self.velocity_factor is not None else ("surface" if self.surface_energy is not None else None)
         return BreakageConfig(delay=int(self.delay), n_classes=len(self.library.size_classes),
                               max_fragments=int(self._np["fragment_shape"].shape[2]), correction=corr)
-
-    @property
-    def min_fragment_volume(self) -> float:
-        return min(s.volume for s in self.shapes)
 
     def tables(self, dtype) -> BreakageTables:
         f = jnp.dtype(dtype)
@@ -354,8 +348,3 @@ def _evaluate(state: ParticleState, params, fire, bc: BreakageConfig) -> Particl
         errors=state.errors | jnp.where(overflow, ErrorCode.SLOT_OVERFLOW, 0).astype(jnp.int32),
         breakage_events=state.breakage_events + jnp.sum(ok, dtype=jnp.int32),
     )
-
-
-def count_breakage_events(levels_before, levels_after):
-    """Number of replacements between two frames (host helper): Σ new slots' parents."""
-    return int(np.sum(np.asarray(levels_after)) - np.sum(np.asarray(levels_before)))

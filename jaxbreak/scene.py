@@ -50,7 +50,6 @@ class StepConfig:
     domain_lower: tuple | None = None
     domain_upper: tuple | None = None
     breakage: object | None = None      # jaxbreak.breakage.BreakageConfig (static part)
-    neighbors: object | None = None     # static neighbour-list config (particle contact)
     exact_polyhedra: bool = True        # polyhedron pairs: exact SAT (True) or face-normal SAT
 
     @property
@@ -171,8 +170,7 @@ class Scene:
 
     @property
     def all_shapes(self) -> list:
-        extra = list(self.breakage.fragment_shapes) if self.breakage is not None else []
-        return list(self.shapes) + extra
+        return list(self.shapes)
 
     def critical_time_step(self) -> float:
         """Smallest critical step over the pairs the scene can produce [s]."""
@@ -202,7 +200,7 @@ class Scene:
                 f"stiffest/lightest contact; lower dt or pass allow_large_dt=True")
 
     # ------------------------------------------------------------------ device side
-    def step_config(self, neighbors=None) -> StepConfig:
+    def step_config(self) -> StepConfig:
         shapes = self.all_shapes
         lo, hi = (None, None) if self.domain is None else (tuple(map(float, self.domain[0])),
                                                             tuple(map(float, self.domain[1])))
@@ -217,7 +215,7 @@ class Scene:
             n_patches=sum(w.kind == "mesh" for w in self.walls) if e.walls else 0,
             domain_lower=lo, domain_upper=hi,
             breakage=self.breakage.config if (e.breakage and self.breakage is not None) else None,
-            neighbors=neighbors, exact_polyhedra=self.exact_polyhedra,
+            exact_polyhedra=self.exact_polyhedra,
         )
 
     def params(self) -> SceneParams:

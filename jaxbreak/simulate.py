@@ -227,7 +227,7 @@ class SimulationResult:
 
 
 @functools.lru_cache(maxsize=64)
-def _compiled_chunk(cfg: StepConfig, n: int, record: Callable, sample_every: int):
+def _compiled_chunk(cfg: StepConfig, n: int, record: Callable):
     step = make_step(cfg)
 
     def body(carry, _):
@@ -245,7 +245,7 @@ def _compiled_chunk(cfg: StepConfig, n: int, record: Callable, sample_every: int
 def run_steps(cfg: StepConfig, params: SceneParams, state: ParticleState, n_steps: int, *,
               nbrs=None, record: Callable = default_record):
     """Jitted scan of ``n_steps`` (no checks): returns (state, nbrs, records). Differentiable."""
-    return _compiled_chunk(cfg, int(n_steps), record, 0)(params, state, nbrs)
+    return _compiled_chunk(cfg, int(n_steps), record)(params, state, nbrs)
 
 
 def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: int = 2000,
@@ -279,6 +279,7 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
         from .pairs import allocate_pairs
 
         nbrs = allocate_pairs(scene, params, state, max_neighbors=max_neighbors)
+    cfg = scene.step_config()   # the neighbour list's static sizes live in its own pytree
     chunk_steps = int(min(chunk_steps, max(n_steps, 1)))
     n_chunks = math.ceil(n_steps / chunk_steps) if n_steps else 0
     if sample_every is not None:
@@ -297,8 +298,7 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
     reallocations = 0
     while done < n_steps:
         n = min(chunk_steps, n_steps - done)
-        cfg = scene.step_config(neighbors=None if nbrs is None else nbrs.config)
-        fn = _compiled_chunk(cfg, n, record, 0)
+        fn = _compiled_chunk(cfg, n, record)
         new_state, new_nbrs, rec = fn(params, state, nbrs)
         if nbrs is not None:
             from .pairs import overflowed, reallocate_pairs

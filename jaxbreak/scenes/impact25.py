@@ -20,7 +20,7 @@ from ..scene import Effects, Scene
 from ..sensors import psd_fractions, psd_record
 from ..shapes import uv_sphere
 from ..simulate import SimulationError, run_steps
-from ..state import describe_errors
+from ..state import describe_errors, random_orientations
 from ..walls import plane
 
 __all__ = ["ImpactOptions", "impact_scene", "run_impact", "scene_force_law"]
@@ -136,7 +136,7 @@ def run_impact(opts: ImpactOptions, *, library=None, return_states: bool = False
     t_contact = math.pi * math.sqrt(parent.mass(opts.density) / opts.stiffness)
     n_steps = int(math.ceil((gap / opts.velocity + 1.5 * t_contact) / scene.dt)) + 2 * opts.delay + 100
     states = [scene.make_state(capacity=capacity, position=pos, velocity=[0, 0, -opts.velocity],
-                               orientation=_orientations(n, 7919 * (opts.seed + r)), seed=opts.seed + r)
+                               orientation=random_orientations(n, 7919 * (opts.seed + r)), seed=opts.seed + r)
               for r in range(opts.replicates)]
     batch = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
     cfg, params = scene.step_config(), scene.params()
@@ -180,9 +180,3 @@ def _model_probs(model, energy):
     from ..breakage_model import probabilities_at
 
     return [float(x) for x in np.asarray(probabilities_at(model, energy)).reshape(-1)]
-
-
-def _orientations(n, seed):
-    from ..quaternion import random_np
-
-    return random_np(np.random.default_rng(seed), n)
