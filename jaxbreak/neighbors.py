@@ -55,6 +55,9 @@ Error bits (``nbrs.error``, an ``int32`` scalar):
   which is exact (clamping never increases the cell distance of two particles) but may
   crowd the boundary cells; that in turn shows as ``CELL_OVERFLOW``.  :func:`reallocate`
   grows the grid to cover the particles.
+* ``CONTACT_OVERFLOW``: set by the force code (``jaxbreak.pairs``), not by the list:
+  more candidate pairs had overlapping bounding spheres than its active-pair capacity
+  (the compacted list the narrow phase runs on).
 
 Rebuild criterion (:func:`needs_rebuild`): an alive particle moved by more than
 ``skin / 2`` since the last build (radius growth counts as motion), or the alive mask
@@ -113,7 +116,9 @@ __all__ = [
     "RADIUS_OVERFLOW",
     "INVALID_INPUT",
     "OUTSIDE_GRID",
+    "CONTACT_OVERFLOW",
     "OVERFLOW_BITS",
+    "compact_mask",
 ]
 
 NEIGHBOR_OVERFLOW = 1
@@ -121,8 +126,9 @@ CELL_OVERFLOW = 2
 RADIUS_OVERFLOW = 4
 INVALID_INPUT = 8
 OUTSIDE_GRID = 16
+CONTACT_OVERFLOW = 32
 #: the bits that mean "the list may be missing pairs"; OUTSIDE_GRID is a warning only.
-OVERFLOW_BITS = NEIGHBOR_OVERFLOW | CELL_OVERFLOW | RADIUS_OVERFLOW | INVALID_INPUT
+OVERFLOW_BITS = NEIGHBOR_OVERFLOW | CELL_OVERFLOW | RADIUS_OVERFLOW | INVALID_INPUT | CONTACT_OVERFLOW
 
 _BIT_NAMES = {
     NEIGHBOR_OVERFLOW: "neighbour capacity K exceeded",
@@ -130,6 +136,7 @@ _BIT_NAMES = {
     RADIUS_OVERFLOW: "radius too large for the grid cell size",
     INVALID_INPUT: "non-finite position or invalid radius of an alive particle",
     OUTSIDE_GRID: "particle outside the grid box (clamped, warning only)",
+    CONTACT_OVERFLOW: "active-pair capacity exceeded (pairs whose bounding spheres overlap)",
 }
 
 # Relative safety margin between the largest pair span the grid must resolve and the
@@ -265,6 +272,58 @@ def compact_pairs(nbrs: NeighborList, max_pairs: int):
     both = jnp.stack([i, j])  # (2, C*K) rows compacted with the same mask
     out, n = _compact(both, jnp.broadcast_to(m, both.shape), max_pairs, c)
     return out[0], out[1], out[1] < c, n[0] > max_pairs
+
+
+_PREFIX_BLOCK = 128
+
+
+def _inclusive_prefix_sum(counts, max_total: int):
+    """Inclusive prefix sum of non-negative int32 ``counts`` (n,) whose total is at most
+    ``max_total``, by blocked triangular matrix products: XLA CPU lowers ``cumsum`` to a
+    slow windowed reduction, while the products run as small GEMMs.  Exact: sums of
+    integers below 2**24 are exact in float32 (else plain ``cumsum``)."""
+    if max_total >= 2**24:
+        return jnp.cumsum(counts, dtype=jnp.int32)
+    n, b = counts.shape[0], _PREFIX_BLOCK
+    nb = -(-n // b)
+    x = jnp.pad(counts, (0, nb * b - n)).astype(jnp.float32).reshape(nb, b)
+    hi = jax.lax.Precision.HIGHEST
+    within = jnp.dot(x, jnp.triu(jnp.ones((b, b), jnp.float32)), precision=hi)    # prefix inside each block
+    before = jnp.dot(jnp.tril(jnp.ones((nb, nb), jnp.float32), -1), within[:, -1], precision=hi)
+    return (within + before[:, None]).reshape(-1)[:n].astype(jnp.int32)
+
+
+def compact_mask(mask, capacity: int):
+    """Flat (row-major) indices of the True entries of a 2-D ``mask`` (R, K), packed into
+    a static length.
+
+    Returns ``(slots, count)``: ``slots`` int32 ``(capacity,)`` holds the indices
+    ``r * K + k`` in increasing order, padded with ``R * K`` (an out-of-range sentinel: pad
+    gathered arrays with one row, scatter with ``mode="drop"``); ``count`` is the number of
+    True entries, so ``count > capacity`` means entries were dropped (the caller must raise
+    an overflow bit).  The prefix sum runs over the R row counts (XLA CPU's cumsum is slow
+    on long arrays); positions within a row are summed column by column.  Jittable and
+    vmappable; ``capacity`` is static.
+    """
+    R, K = mask.shape
+    # materialise the mask once: fused into the column sums below, it is recomputed per column
+    mask = jax.lax.optimization_barrier(mask)
+    m = mask.astype(jnp.int32)
+    if K <= 32:
+        cols = [jnp.zeros((R,), jnp.int32)]
+        for k in range(1, K):
+            cols.append(cols[-1] + m[:, k - 1])
+        within = jnp.stack(cols, 1)                               # exclusive prefix in the row
+        row_count = cols[-1] + m[:, K - 1]
+    else:
+        inclusive = jnp.cumsum(m, axis=1, dtype=jnp.int32)
+        within, row_count = inclusive - m, inclusive[:, -1]
+    row_start = _inclusive_prefix_sum(row_count, R * K) - row_count
+    slot = row_start[:, None] + within
+    dest = jnp.where(mask & (slot < capacity), slot, capacity).reshape(-1)
+    slots = jnp.full((capacity,), R * K, jnp.int32).at[dest].set(
+        jnp.arange(R * K, dtype=jnp.int32), mode="drop", wrap_negative_indices=False)
+    return slots, jnp.sum(row_count, dtype=jnp.int32)
 
 
 def did_overflow(nbrs: NeighborList) -> jax.Array:

@@ -16,6 +16,7 @@ larger lists and re-runs the chunk.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -36,6 +37,9 @@ class PairState:
     nbrs: nb.NeighborList
     spring: jax.Array        # (C, K, 3) tangential spring of row i's k-th pair
     partner: jax.Array       # (C, K) int32 partner the spring belongs to (C = none)
+    active_slots: jax.Array | None = None  # (M,) int32 flat entries evaluated at the last step;
+    #                                         M = active-pair capacity (static); None: all C K
+    max_active: jax.Array | None = None    # int32 scalar: most active pairs seen (for sizing)
 
     @property
     def config(self):
@@ -53,9 +57,28 @@ def _skin(scene) -> float:
     return 0.2 * max(s.radius for s in scene.all_shapes)
 
 
+def _count_active(nbrs, position, radius, alive) -> int:
+    """Host: candidates of the list whose bounding spheres overlap now."""
+    idx = np.asarray(nbrs.idx)
+    C = idx.shape[0]
+    pos, rad, alv = (np.concatenate([np.asarray(a), np.asarray(a)[:1]]) for a in (position, radius, alive))
+    d = pos[idx] - pos[:C, None, :]
+    reach = rad[:C, None] + rad[idx]
+    return int(np.sum((idx < C) & alv[:C, None] & alv[idx] & (np.sum(d * d, -1) < reach * reach)))
+
+
 def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=None,
-                   capacity_multiplier: float = 1.5) -> PairState:
-    """Host side: size and build the first neighbour list for ``state``."""
+                   capacity_multiplier: float = 1.5, active_capacity="auto") -> PairState:
+    """Host side: size and build the first neighbour list for ``state``.
+
+    Args:
+      max_neighbors, cell_capacity: neighbour-list sizes (default: measured, x multiplier).
+      active_capacity: length M of the compacted list of candidate pairs whose bounding
+        spheres overlap, the only pairs the narrow phase evaluates; "auto": the larger of
+        C/4 and ``capacity_multiplier`` x the current count (at most C K); None: evaluate all
+        C K candidates (no compaction).  Overflow sets ``CONTACT_OVERFLOW`` (the runner
+        re-allocates and re-runs the chunk).
+    """
     radius = np.asarray(_radii(params, state))
     lo, hi = (None, None) if scene.domain is None else scene.domain
     nbrs = nb.allocate(np.asarray(state.position), radius, np.asarray(state.alive), skin=_skin(scene),
@@ -63,14 +86,33 @@ def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=No
                        max_radius=max(s.radius for s in scene.all_shapes),
                        max_neighbors=max_neighbors, cell_capacity=cell_capacity)
     C, K = nbrs.idx.shape
-    return PairState(nbrs=nbrs, spring=jnp.zeros((C, K, 3), state.dtype), partner=nbrs.idx)
+    if isinstance(active_capacity, str):
+        if active_capacity != "auto":
+            raise ValueError(f"active_capacity must be 'auto', None or a positive integer, got {active_capacity!r}")
+        count = _count_active(nbrs, state.position, radius, state.alive)
+        active_capacity = max(math.ceil(C / 4), math.ceil(capacity_multiplier * count), 1)
+    slots = None
+    if active_capacity is not None:
+        if isinstance(active_capacity, bool) or int(active_capacity) != active_capacity or active_capacity < 1:
+            raise ValueError(f"active_capacity must be 'auto', None or a positive integer, got {active_capacity!r}")
+        slots = jnp.full((min(int(active_capacity), C * K),), C * K, jnp.int32)
+    return PairState(nbrs=nbrs, spring=jnp.zeros((C, K, 3), state.dtype), partner=nbrs.idx,
+                     active_slots=slots, max_active=jnp.zeros((), jnp.int32))
 
 
 def reallocate_pairs(scene, params, state, old: PairState) -> PairState:
-    """After an overflow: twice the neighbour and cell capacities of ``old``."""
+    """After an overflow: twice the capacity that overflowed (neighbour list and cells, or
+    the active-pair list), the others kept at least as large as in ``old``."""
     cfg = old.nbrs.config
-    return allocate_pairs(scene, params, state, max_neighbors=2 * cfg.max_neighbors,
-                          cell_capacity=2 * cfg.cell_capacity if cfg.method == "cell" else None)
+    err = int(old.nbrs.error)
+    grow_list = bool(err & (nb.OVERFLOW_BITS & ~nb.CONTACT_OVERFLOW))
+    k = 2 * cfg.max_neighbors if grow_list else cfg.max_neighbors
+    cells = (2 if grow_list else 1) * cfg.cell_capacity if cfg.method == "cell" else None
+    active = None
+    if old.active_slots is not None:
+        m = old.active_slots.shape[0]
+        active = max(2 * m if err & nb.CONTACT_OVERFLOW else m, int(old.max_active))
+    return allocate_pairs(scene, params, state, max_neighbors=k, cell_capacity=cells, active_capacity=active)
 
 
 def overflowed(pstate: PairState):
@@ -99,100 +141,130 @@ def face_sat_contact(fa, fb):
     exact for vertex-face and face-face contacts; edge-edge contacts (where the exact axis
     is an edge cross product) get a slightly larger depth.  Point: the middle of the two
     support features along the normal (vertices within a small tolerance of the extreme
-    projections).  About (F_a + F_b)(V_a + V_b) dot products: ~100x cheaper than the exact
-    Gauss-map SAT with the intersection-centroid point (``narrowphase.polyhedron_polyhedron``).
+    projections).  A body's support along its own face normal is that face's offset, so
+    only the other body's vertices are projected: V_b F_a + V_a F_b dot products, about
+    200x cheaper than the exact Gauss-map SAT with the intersection-centroid point
+    (``narrowphase.polyhedron_polyhedron``).
     """
     va, vb = fa["vertices"], fb["vertices"]
     na, nb_ = fa["face_normals"], fb["face_normals"]
-    axes = jnp.concatenate([na, -nb_], 0)                               # (Fa + Fb, 3), from A to B
-    pa = va @ axes.T                                                    # (Va, F)
-    pb = vb @ axes.T
-    overlap = jnp.max(pa, 0) - jnp.min(pb, 0)
+    over_a = fa["face_offsets"] - jnp.min(vb @ na.T, 0)              # along +n_a (from A to B)
+    over_b = fb["face_offsets"] - jnp.min(va @ nb_.T, 0)             # along -n_b
+    overlap = jnp.concatenate([over_a, over_b])
+    axes = jnp.concatenate([na, -nb_], 0)
     k = jnp.argmin(overlap)
     depth = overlap[k]
     n = axes[k]
-    tol = 1e-3 * jnp.maximum(jnp.max(pa[:, k]) - jnp.min(pa[:, k]), 1e-30) + jnp.maximum(depth, 0)
-    wa = (pa[:, k] >= jnp.max(pa[:, k]) - tol) & fa["vertex_mask"]
-    wb = (pb[:, k] <= jnp.min(pb[:, k]) + tol) & fb["vertex_mask"]
+    pa, pb = va @ n, vb @ n
+    tol = 1e-3 * jnp.maximum(jnp.max(pa) - jnp.min(pa), 1e-30) + jnp.maximum(depth, 0)
+    wa = (pa >= jnp.max(pa) - tol) & fa["vertex_mask"]
+    wb = (pb <= jnp.min(pb) + tol) & fb["vertex_mask"]
     ca = jnp.sum(jnp.where(wa[:, None], va, 0), 0) / jnp.maximum(jnp.sum(wa, dtype=va.dtype), 1)
     cb = jnp.sum(jnp.where(wb[:, None], vb, 0), 0) / jnp.maximum(jnp.sum(wb, dtype=vb.dtype), 1)
     return depth, n, 0.5 * (ca + cb)
 
 
-def pair_contacts(cfg, params, state, geo, idx):
-    """(depth, normal, point) (C, K), (C, K, 3), (C, K, 3) of row i with partner idx[i, k]."""
-    j = idx
-    pos = _pad(state.position)
-    rad = _pad(geo.radius)
-    sph = _pad(geo.is_sphere)
-    xi, xj = state.position[:, None, :], pos[j]
-    ri, rj = geo.radius[:, None], rad[j]
-    si, sj = geo.is_sphere[:, None], sph[j]
-    both = jax.vmap(jax.vmap(nph.sphere_sphere))
+def pair_contacts(cfg, params, state, geo, i, j):
+    """(depth, normal, point) (E,), (E, 3), (E, 3) of E pairs: particle ``i`` (A) with ``j`` (B).
+
+    ``i``, ``j`` index the particle arrays padded with one dummy row (the sentinel C).
+    """
+    take = lambda x, k: _pad(x)[k]
+    xi, xj = take(state.position, i), take(state.position, j)
+    ri, rj = take(geo.radius, i), take(geo.radius, j)
     if not cfg.has_polyhedra:
-        return both(jnp.broadcast_to(xi, xj.shape), jnp.broadcast_to(ri, rj.shape), xj, rj)
+        return jax.vmap(nph.sphere_sphere)(xi, ri, xj, rj)
+    si, sj = take(geo.is_sphere, i), take(geo.is_sphere, j)
     feats = {k: v[state.shape_id] for k, v in params.shapes.features.items()}
     world = jax.vmap(nph.transform_features)(feats, geo.rotation, state.position)
-    wj = {k: _pad(v)[j] for k, v in world.items()}
-    wi = {k: jnp.broadcast_to(v[:, None], (v.shape[0], j.shape[1]) + v.shape[1:]) for k, v in world.items()}
+    wi = {k: take(v, i) for k, v in world.items()}
+    wj = {k: take(v, j) for k, v in world.items()}
     if cfg.exact_polyhedra:
-        poly = jax.vmap(jax.vmap(lambda a, b: nph.polyhedron_polyhedron(a, b)))
+        poly = jax.vmap(lambda a, b: nph.polyhedron_polyhedron(a, b))
     else:
-        poly = jax.vmap(jax.vmap(face_sat_contact))
+        poly = jax.vmap(face_sat_contact)
     depth, normal, point = poly(wi, wj)
     if cfg.has_spheres:
         def sph_poly(c, r, f):
             return nph.sphere_polyhedron(c, r, f["vertices"], f["face_normals"], f["face_offsets"], f["triangles"])
 
-        xi_b, ri_b = jnp.broadcast_to(xi, xj.shape), jnp.broadcast_to(ri, rj.shape)
-        d_ss, n_ss, p_ss = both(xi_b, ri_b, xj, rj)
-        d_sp, n_sp, p_sp = jax.vmap(jax.vmap(sph_poly))(xi_b, ri_b, wj)          # i sphere, j polyhedron
-        d_ps, n_ps, p_ps = jax.vmap(jax.vmap(sph_poly))(xj, rj, wi)             # j sphere, i polyhedron
+        d_ss, n_ss, p_ss = jax.vmap(nph.sphere_sphere)(xi, ri, xj, rj)
+        d_sp, n_sp, p_sp = jax.vmap(sph_poly)(xi, ri, wj)          # i sphere, j polyhedron
+        d_ps, n_ps, p_ps = jax.vmap(sph_poly)(xj, rj, wi)          # j sphere, i polyhedron
         pick = lambda a, b, c, d: jnp.where(
-            (si & sj)[(...,) + (None,) * (a.ndim - 2)], a,
-            jnp.where((si & ~sj)[(...,) + (None,) * (a.ndim - 2)], b,
-                      jnp.where((~si & sj)[(...,) + (None,) * (a.ndim - 2)], c, d)))
+            (si & sj)[(...,) + (None,) * (a.ndim - 1)], a,
+            jnp.where((si & ~sj)[(...,) + (None,) * (a.ndim - 1)], b,
+                      jnp.where((~si & sj)[(...,) + (None,) * (a.ndim - 1)], c, d)))
         depth = pick(d_ss, d_sp, d_ps, depth)
         normal = pick(n_ss, n_sp, -n_ps, normal)
         point = pick(p_ss, p_sp, p_ps, point)
     return depth, normal, point
 
 
+def pair_entries(pstate: "PairState", idx, position, bounding_radius, alive):
+    """The candidate pairs the narrow phase evaluates: ``(i, j, flat, count)`` (E,) each.
+
+    With an active-pair capacity (``pstate.active_slots``), only candidates whose bounding
+    spheres overlap (the only ones that can touch) are kept, compacted to that static
+    length and padded with i = j = C, flat = C K; else all C K entries of the list.
+    ``flat = i K + k`` addresses the (C, K) spring array.
+    """
+    C, K = idx.shape
+    j_all = idx.reshape(-1)
+    if pstate.active_slots is None:
+        flat = jnp.arange(C * K, dtype=jnp.int32)
+        return flat // K, j_all, flat, jnp.zeros((), jnp.int32)
+    xj, rj, aj = _pad(position)[idx], _pad(bounding_radius)[idx], _pad(alive)[idx]
+    d = xj - position[:, None, :]
+    dist2 = d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]
+    reach = bounding_radius[:, None] + rj
+    overlap = (idx < C) & alive[:, None] & aj & (dist2 < reach * reach)
+    flat, count = nb.compact_mask(overlap, pstate.active_slots.shape[0])
+    live = flat < C * K
+    return jnp.where(live, flat // K, C), jnp.where(live, _pad(j_all)[jnp.minimum(flat, C * K)], C), flat, count
+
+
 def pair_stage(cfg, params, state, geo, pstate: PairState):
     """Forces from particle pairs: (force, torque, cf, n_contacts, new PairState)."""
+    from .simulate import _pair_params, accumulate
+
     C = state.capacity
     nbrs = nb.maybe_update(pstate.nbrs, state.position, geo.radius, state.alive)
     idx = nbrs.idx
-    spring = _rematch(pstate.spring, pstate.partner, idx, C)
-    valid = (idx < C) & state.alive[:, None] & _pad(state.alive)[idx]
-    depth, normal, point = pair_contacts(cfg, params, state, geo, idx)
+    K = idx.shape[1]
+    # springs follow their partners only when the list was rebuilt (else it is the same list)
+    spring = jax.lax.cond(nbrs.build_count != pstate.nbrs.build_count,
+                          lambda: _rematch(pstate.spring, pstate.partner, idx, C), lambda: pstate.spring)
+    i, j, flat, count = pair_entries(pstate, idx, state.position, geo.radius, state.alive)
+    slots, max_active = pstate.active_slots, pstate.max_active
+    if slots is not None:
+        overflow = count > slots.shape[0]
+        nbrs = dataclasses.replace(nbrs, error=nbrs.error | jnp.where(overflow, nb.CONTACT_OVERFLOW, 0).astype(jnp.int32))
+        slots, max_active = flat, jnp.maximum(max_active, count)
+    alive = _pad(state.alive)
+    valid = (j < C) & alive[i] & alive[j]
+    depth, normal, point = pair_contacts(cfg, params, state, geo, i, j)
     depth = jnp.where(valid, depth, -1)
-    j = idx
-    vel, omega = _pad(state.velocity), _pad(state.angular_velocity)
-    pos = _pad(state.position)
-    arm_i = point - state.position[:, None, :]
-    arm_j = point - pos[j]
-    v_i = state.velocity[:, None, :] + jnp.cross(state.angular_velocity[:, None, :], arm_i)
-    v_j = vel[j] + jnp.cross(omega[j], arm_j)
-    w_rel = omega[j] - state.angular_velocity[:, None, :]
-    m_i, m_j = state.mass[:, None], _pad(state.mass)[j]
-    r_i, r_j = geo.radius[:, None], _pad(geo.radius)[j]
+    take = lambda x, k: _pad(x)[k]
+    x_i, x_j = take(state.position, i), take(state.position, j)
+    w_i, w_j = take(state.angular_velocity, i), take(state.angular_velocity, j)
+    arm_i, arm_j = point - x_i, point - x_j
+    v_i = take(state.velocity, i) + jnp.cross(w_i, arm_i)
+    v_j = take(state.velocity, j) + jnp.cross(w_j, arm_j)
+    m_i, m_j = take(state.mass, i), take(state.mass, j)
+    r_i, r_j = take(geo.radius, i), take(geo.radius, j)
     m_eff = m_i * m_j / (m_i + m_j)
     r_eff = r_i * r_j / (r_i + r_j)
-    from .simulate import _pair_params
-
-    p = _pair_params(params.pairs, jnp.broadcast_to(state.material_id[:, None], idx.shape),
-                     _pad(state.material_id)[j])
-    f, tau_roll, fn, spring = contact_forces(cfg.law, p, depth, normal, v_j - v_i, w_rel, m_eff, r_eff,
-                                             spring, cfg.dt)
-    torque_j = jnp.cross(arm_j, f) + tau_roll
-    torque_i = -jnp.cross(arm_i, f) - tau_roll
-    cf_pair = jnp.maximum(fn, 0)
-    touching = (depth > 0).astype(jnp.int32)
-    flat = j.reshape(-1)
-    force = -jnp.sum(f, 1)
-    force = force.at[flat].add(f.reshape(-1, 3), mode="drop")
-    torque = jnp.sum(torque_i, 1).at[flat].add(torque_j.reshape(-1, 3), mode="drop")
-    cf = jnp.sum(cf_pair, 1).at[flat].add(cf_pair.reshape(-1), mode="drop")
-    n_contacts = jnp.sum(touching, 1, dtype=jnp.int32).at[flat].add(touching.reshape(-1), mode="drop")
-    return force, torque, cf, n_contacts, PairState(nbrs=nbrs, spring=spring, partner=idx)
+    p = _pair_params(params.pairs, take(state.material_id, i), take(state.material_id, j))
+    s_in = _pad(spring.reshape(C * K, 3))[flat]
+    f, tau_roll, fn, s_out = contact_forces(cfg.law, p, depth, normal, v_j - v_i, w_j - w_i, m_eff, r_eff,
+                                            s_in, cfg.dt)
+    # one scatter for both partners: B (j) gets +F, A (i) gets -F, each with its lever arm
+    force, torque, cf, n_contacts = accumulate(
+        jnp.concatenate([j, i]), jnp.concatenate([f, -f]),
+        jnp.concatenate([jnp.cross(arm_j, f) + tau_roll, -jnp.cross(arm_i, f) - tau_roll]),
+        jnp.concatenate([fn, fn]), jnp.concatenate([depth > 0, depth > 0]), C)
+    # candidates not evaluated cannot touch: their springs are dropped (zero)
+    spring = jnp.zeros((C * K, 3), s_out.dtype).at[flat].set(s_out, mode="drop").reshape(C, K, 3)
+    return force, torque, cf, n_contacts, PairState(nbrs=nbrs, spring=spring, partner=idx,
+                                                    active_slots=slots, max_active=max_active)

@@ -51,6 +51,7 @@ class StepConfig:
     domain_upper: tuple | None = None
     breakage: object | None = None      # jaxbreak.breakage.BreakageConfig (static part)
     exact_polyhedra: bool = True        # polyhedron pairs: exact SAT (True) or face-normal SAT
+    wall_capacity: int | None = None    # compacted particle-plane entries (None: all C x P)
 
     @property
     def n_walls(self) -> int:

@@ -27,7 +27,7 @@ import numpy as np
 
 from . import quaternion as quat
 from .contact import ContactParams, contact_forces
-from .geometry import plane_contacts, world_vertices
+from .geometry import plane_contacts, plane_entries, plane_heights, world_vertices
 from .scene import Scene, SceneParams, StepConfig
 from .state import ErrorCode, ParticleState, describe_errors
 
@@ -69,40 +69,90 @@ def particle_geometry(cfg: StepConfig, params: SceneParams, state: ParticleState
     return _Geometry(rot, shapes.radius[state.shape_id], shapes.is_sphere[state.shape_id], verts)
 
 
-def wall_stage(cfg: StepConfig, params: SceneParams, state: ParticleState, geo: _Geometry):
-    """Forces from walls: (force (C,3), torque (C,3), cf (C,), n_contacts (C,), springs)."""
-    walls = params.walls
-    depth, normal, point = plane_contacts(walls, state.position, geo.radius, geo.is_sphere, geo.vertices)
-    wall_vel = jnp.broadcast_to(walls.plane_velocity[None], point.shape)
-    wall_mat = walls.plane_material
-    if cfg.n_patches:
-        from .mesh_contact import mesh_contacts
+def pad_row(x):
+    """Append one dummy row so that index C (the sentinel of compacted lists) is a valid gather."""
+    return jnp.concatenate([x, x[:1]], 0)
 
-        d2, n2, p2, mesh_overflow = mesh_contacts(
-            walls, state.position, geo.radius, geo.is_sphere, geo.rotation, state.shape_id,
-            params.shapes.features if cfg.has_polyhedra else None)
-        state = state.replace(errors=state.errors | jnp.where(mesh_overflow, ErrorCode.NEIGHBOR_OVERFLOW, 0
-                                                              ).astype(jnp.int32))
-        depth = jnp.concatenate([depth, d2], 1)
-        normal = jnp.concatenate([normal, n2], 1)
-        point = jnp.concatenate([point, p2], 1)
-        wall_vel = jnp.concatenate([wall_vel, jnp.broadcast_to(walls.patch_velocity[None], p2.shape)], 1)
-        wall_mat = jnp.concatenate([wall_mat, walls.patch_material])
+
+def scatter_rows(index, values, n: int):
+    """(n, D) sums of the rows of ``values`` (E, D) by ``index`` (E,); index n is dropped."""
+    return jnp.zeros((n, values.shape[1]), values.dtype).at[index].add(values, mode="drop")
+
+
+def accumulate(index, force, torque, normal_force, touching, n: int):
+    """Per-particle force (n,3), torque (n,3), CF (n,) and contact count (n,) of E contacts
+    acting on particles ``index`` (one scatter for all four)."""
+    vals = jnp.concatenate([force, torque, jnp.maximum(normal_force, 0)[:, None],
+                            touching.astype(force.dtype)[:, None]], 1)
+    acc = scatter_rows(index, vals, n)
+    return acc[:, :3], acc[:, 3:6], acc[:, 6], jnp.round(acc[:, 7]).astype(jnp.int32)
+
+
+def _plane_stage(cfg: StepConfig, params: SceneParams, state: ParticleState, geo: _Geometry):
+    """Plane/rectangle walls on the (particle, plane) entries whose bounding sphere reaches
+    the plane (all C x P when ``cfg.wall_capacity`` is None)."""
+    walls = params.walls
+    C, P = state.capacity, cfg.n_planes
+    part, plane, flat, count = plane_entries(walls, state.position, geo.radius, state.alive, cfg.wall_capacity)
+    errors = state.errors
+    if cfg.wall_capacity is not None:
+        errors = errors | jnp.where(count > cfg.wall_capacity, ErrorCode.WALL_OVERFLOW, 0).astype(jnp.int32)
+    take = lambda x: pad_row(x)[part]
+    pos, vel, omega = take(state.position), take(state.velocity), take(state.angular_velocity)
+    verts = None if geo.vertices is None else take(geo.vertices)
+    depth, normal, point = plane_contacts(walls, plane, pos, take(geo.radius), take(geo.is_sphere), verts)
+    depth = jnp.where(take(state.alive), depth, -1)
+    arm = point - pos
+    v_rel = vel + jnp.cross(omega, arm) - walls.plane_velocity[plane]
+    p = _pair_params(params.pairs, take(state.material_id), walls.plane_material[plane])
+    radius = take(geo.radius)
+    spring = pad_row(state.wall_spring[:, :P].reshape(C * P, 3))[flat]
+    f, tau_roll, fn, spring = contact_forces(cfg.law, p, depth, normal, v_rel, omega, take(state.mass), radius,
+                                             spring, cfg.dt)
+    out = accumulate(part, f, jnp.cross(arm, f) + tau_roll, fn, depth > 0, C)
+    # entries not evaluated cannot touch: their springs are dropped (zero)
+    springs = jnp.zeros((C * P, 3), spring.dtype).at[flat].set(spring, mode="drop").reshape(C, P, 3)
+    return out, springs, errors
+
+
+def _mesh_stage(cfg: StepConfig, params: SceneParams, state: ParticleState, geo: _Geometry):
+    """Triangle-mesh patches (dense over C x Q; at most a few candidate triangles each)."""
+    from .mesh_contact import mesh_contacts
+
+    walls, P = params.walls, cfg.n_planes
+    depth, normal, point, mesh_overflow = mesh_contacts(
+        walls, state.position, geo.radius, geo.is_sphere, geo.rotation, state.shape_id,
+        params.shapes.features if cfg.has_polyhedra else None)
+    errors = state.errors | jnp.where(mesh_overflow, ErrorCode.NEIGHBOR_OVERFLOW, 0).astype(jnp.int32)
     depth = jnp.where(state.alive[:, None], depth, -1)
-    arm = point - state.position[:, None, :]                                   # (C, W, 3)
+    arm = point - state.position[:, None, :]                                   # (C, Q, 3)
     v_point = state.velocity[:, None, :] + jnp.cross(state.angular_velocity[:, None, :], arm)
-    v_rel = v_point - wall_vel
+    v_rel = v_point - walls.patch_velocity[None]
     w_rel = jnp.broadcast_to(state.angular_velocity[:, None, :], v_rel.shape)
-    p = _pair_params(params.pairs, state.material_id[:, None], wall_mat[None, :])
+    p = _pair_params(params.pairs, state.material_id[:, None], walls.patch_material[None, :])
     m_eff = jnp.broadcast_to(state.mass[:, None], depth.shape)
     r_eff = jnp.broadcast_to(geo.radius[:, None], depth.shape)
     f, tau_roll, fn, springs = contact_forces(cfg.law, p, depth, normal, v_rel, w_rel, m_eff, r_eff,
-                                              state.wall_spring, cfg.dt)
-    force = jnp.sum(f, axis=1)
-    torque = jnp.sum(jnp.cross(arm, f) + tau_roll, axis=1)
-    cf = jnp.sum(jnp.maximum(fn, 0), axis=1)
-    n_contacts = jnp.sum(depth > 0, axis=1, dtype=jnp.int32)
-    return force, torque, cf, n_contacts, springs, state.errors
+                                              state.wall_spring[:, P:], cfg.dt)
+    out = (jnp.sum(f, axis=1), jnp.sum(jnp.cross(arm, f) + tau_roll, axis=1), jnp.sum(jnp.maximum(fn, 0), axis=1),
+           jnp.sum(depth > 0, axis=1, dtype=jnp.int32))
+    return out, springs, errors
+
+
+def wall_stage(cfg: StepConfig, params: SceneParams, state: ParticleState, geo: _Geometry):
+    """Forces from walls: (force (C,3), torque (C,3), cf (C,), n_contacts (C,), springs, errors)."""
+    totals, springs = None, []
+    if cfg.n_planes:
+        totals, s, errors = _plane_stage(cfg, params, state, geo)
+        state = state.replace(errors=errors)
+        springs.append(s)
+    if cfg.n_patches:
+        out, s, errors = _mesh_stage(cfg, params, state, geo)
+        state = state.replace(errors=errors)
+        totals = out if totals is None else tuple(a + b for a, b in zip(totals, out))
+        springs.append(s)
+    force, torque, cf, n_contacts = totals
+    return force, torque, cf, n_contacts, jnp.concatenate(springs, 1), state.errors
 
 
 def _free_rotation(q, omega, inertia, dt):
@@ -216,7 +266,12 @@ def default_record(state: ParticleState, n_contacts, params=None):
 
 @dataclasses.dataclass
 class SimulationResult:
-    """Final state, per-step records (numpy, stacked over steps) and sampled frames."""
+    """Final state, per-step records (numpy, stacked over steps) and sampled frames.
+
+    ``config`` is the step configuration the run ended with (capacities grown by
+    re-allocation included) and ``nbrs`` the final pair state: pass both to
+    :func:`run_steps` to continue without re-sizing.
+    """
 
     state: ParticleState
     records: dict
@@ -224,6 +279,25 @@ class SimulationResult:
     n_steps: int
     nbrs: object = None
     reallocations: int = 0
+    config: StepConfig | None = None
+
+
+def wall_capacity_for(cfg: StepConfig, params: SceneParams, state: ParticleState, *,
+                      multiplier: float = 1.5) -> int | None:
+    """Host: a capacity for the compacted particle-plane list of ``state``.
+
+    The larger of C/8 and ``multiplier`` x the entries within two bounding radii of a plane
+    (those that can reach it soon), at most C x P; None when the scene has no planes.
+    The step raises ``WALL_OVERFLOW`` when more entries are in reach; the runner then
+    doubles the capacity and re-runs the chunk.
+    """
+    if not (cfg.effects.walls and cfg.n_planes) or state.capacity == 0:
+        return None
+    radius = np.asarray(params.shapes.radius)[np.asarray(state.shape_id)]
+    h = np.asarray(plane_heights(params.walls, jnp.asarray(state.position)))
+    near = int(np.sum(np.asarray(state.alive)[:, None] & (h < 2 * radius[:, None])))
+    C, P = state.capacity, cfg.n_planes
+    return int(min(C * P, max(math.ceil(C / 8), math.ceil(multiplier * near), 1)))
 
 
 @functools.lru_cache(maxsize=64)
@@ -251,7 +325,8 @@ def run_steps(cfg: StepConfig, params: SceneParams, state: ParticleState, n_step
 def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: int = 2000,
              sample_every: int | None = None, record: Callable = default_record, progress: bool | None = None,
              throw: bool = True, output: str | None = None, summary: dict | None = None,
-             params: SceneParams | None = None, max_neighbors: int | None = None) -> SimulationResult:
+             params: SceneParams | None = None, max_neighbors: int | None = None,
+             wall_capacity: int | str | None = "auto", active_capacity: int | str | None = "auto") -> SimulationResult:
     """Run ``n_steps`` steps of ``scene`` from ``state``.
 
     Args:
@@ -266,6 +341,11 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
       output: HDF5 path for frames + records + summary (written atomically).
       max_neighbors: initial neighbour-list width K (default: measured on ``state``); the
         runner doubles it and re-runs the chunk whenever the list overflows.
+      wall_capacity: length of the compacted list of particle-plane entries in reach
+        ("auto": :func:`wall_capacity_for`; None: evaluate all C x P).
+      active_capacity: length of the compacted list of particle pairs whose bounding
+        spheres overlap ("auto", None or an int; see :func:`jaxbreak.pairs.allocate_pairs`).
+      Every capacity that overflows is doubled and its chunk re-run (never a silent loss).
     """
     if int(n_steps) != n_steps or n_steps < 0:
         raise ValueError(f"n_steps must be a non-negative integer, got {n_steps!r}")
@@ -278,8 +358,15 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
     if scene.effects.particle_contact:
         from .pairs import allocate_pairs
 
-        nbrs = allocate_pairs(scene, params, state, max_neighbors=max_neighbors)
+        nbrs = allocate_pairs(scene, params, state, max_neighbors=max_neighbors, active_capacity=active_capacity)
     cfg = scene.step_config()   # the neighbour list's static sizes live in its own pytree
+    if wall_capacity == "auto":
+        wall_capacity = wall_capacity_for(cfg, params, state)
+    elif wall_capacity is not None and (isinstance(wall_capacity, (bool, str)) or int(wall_capacity) != wall_capacity
+                                        or wall_capacity < 1):
+        raise ValueError(f"wall_capacity must be 'auto', None or a positive integer, got {wall_capacity!r}")
+    if cfg.n_planes and wall_capacity is not None:
+        cfg = dataclasses.replace(cfg, wall_capacity=int(min(int(wall_capacity), state.capacity * cfg.n_planes)))
     chunk_steps = int(min(chunk_steps, max(n_steps, 1)))
     n_chunks = math.ceil(n_steps / chunk_steps) if n_steps else 0
     if sample_every is not None:
@@ -300,12 +387,17 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
         n = min(chunk_steps, n_steps - done)
         fn = _compiled_chunk(cfg, n, record)
         new_state, new_nbrs, rec = fn(params, state, nbrs)
+        if (int(new_state.errors) & ~int(state.errors) & ErrorCode.WALL_OVERFLOW) and cfg.wall_capacity is not None:
+            # Re-run the chunk with twice the wall-contact capacity: nothing is lost silently.
+            cfg = dataclasses.replace(cfg, wall_capacity=min(2 * cfg.wall_capacity, state.capacity * cfg.n_planes))
+            reallocations += 1
+            continue
         if nbrs is not None:
             from .pairs import overflowed, reallocate_pairs
 
             if bool(overflowed(new_nbrs)):
                 # Re-run the chunk with a larger list: a missed contact is never silent.
-                nbrs = reallocate_pairs(scene, params, state, nbrs)
+                nbrs = reallocate_pairs(scene, params, state, new_nbrs)  # its bits say what overflowed
                 reallocations += 1
                 continue
         state, nbrs = new_state, new_nbrs
@@ -328,7 +420,7 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
     rec_all = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, 0), *records) if records else {}
     frame_all = {key: np.stack([f[key] for f in frames]) for key in frames[0]}
     result = SimulationResult(state=state, records=rec_all, frames=frame_all, n_steps=done, nbrs=nbrs,
-                              reallocations=reallocations)
+                              reallocations=reallocations, config=cfg)
     if output is not None:
         from .io import write_result
 

@@ -27,6 +27,7 @@ class ErrorCode(enum.IntFlag):
     SLOT_OVERFLOW = 2       # breakage needed more free slots than the capacity has
     NEIGHBOR_OVERFLOW = 4   # the contact-candidate list was too small
     ESCAPED = 8             # a particle left the scene's domain box
+    WALL_OVERFLOW = 16      # more particle-plane entries in reach than the wall-contact capacity
 
 
 _ERROR_TEXT = {
@@ -34,6 +35,7 @@ _ERROR_TEXT = {
     ErrorCode.SLOT_OVERFLOW: "breakage produced more fragments than free slots (raise the capacity)",
     ErrorCode.NEIGHBOR_OVERFLOW: "the neighbour list overflowed",
     ErrorCode.ESCAPED: "a particle left the domain box",
+    ErrorCode.WALL_OVERFLOW: "more particle-plane entries in reach than the wall-contact capacity",
 }
 
 

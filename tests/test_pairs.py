@@ -77,14 +77,15 @@ def test_swapping_a_and_b_gives_the_same_motion():
 
 def test_runner_recovers_from_neighbour_overflow_and_matches_its_twin():
     """27 spheres converge into a cluster: a list sized for the dilute start overflows; the
-    runner re-allocates and re-runs the chunk, and the result equals a run whose list was
-    large enough from the start."""
+    runner re-allocates and re-runs the chunk (the neighbour list and the compacted list of
+    overlapping pairs both overflow), and the result equals a run whose list was large
+    enough from the start and whose narrow phase evaluates every candidate (no compaction)."""
     scene = pair_scene([sphere(0.02)], e=0.5, friction=0.3, dt=1.5e-5)
     g = np.arange(3) * 0.06 - 0.06
     pos = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
     st = scene.make_state(capacity=27, position=pos, velocity=-pos * 30.0)
     small = simulate(scene, st, 2000, chunk_steps=500, max_neighbors=1)
-    big = simulate(scene, st, 2000, chunk_steps=500, max_neighbors=26)
+    big = simulate(scene, st, 2000, chunk_steps=500, max_neighbors=26, active_capacity=None)
     assert small.reallocations >= 1 and big.reallocations == 0
     np.testing.assert_allclose(np.asarray(small.state.position), np.asarray(big.state.position), atol=1e-12)
     np.testing.assert_allclose(np.asarray(small.state.velocity), np.asarray(big.state.velocity), atol=1e-9)

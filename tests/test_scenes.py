@@ -97,8 +97,27 @@ def test_bench_scene_runs_without_overflow_or_loss():
     from jaxbreak.scenes.bench import BenchOptions, run_bench
 
     out = run_bench(BenchOptions(n=125, steps=300, repeats=1))
-    assert out["errors"] == 0 and not out["neighbor_overflow"]
+    assert out["errors"] == 0 and not out["neighbor_overflow"] and out["alive"] == 125
     assert out["n"] == 125 and math.isfinite(out["kinetic_energy_J"])
+    assert out["max_active_pairs"] <= out["active_pair_capacity"]
+
+
+def test_bench_scene_long_run_settles_without_nan_loss_or_silent_overflow():
+    """0.25 s of the benchmark scene (50000 steps): the lattice collapses into a bed, the
+    contact lists grow past their first sizes (re-allocated, never truncated), nothing is
+    lost or escapes the domain, and the kinetic energy ends far below its start."""
+    from jaxbreak.neighbors import did_overflow
+    from jaxbreak.scenes.bench import BenchOptions, bench_scene, step_count_record
+    from jaxbreak.simulate import kinetic_energy
+
+    scene, state = bench_scene(BenchOptions(n=64, dtype="float32"))
+    res = simulate(scene, state, 50_000, chunk_steps=5_000, record=step_count_record)
+    final = res.state
+    assert int(final.errors) == 0 and not bool(did_overflow(res.nbrs.nbrs))
+    assert bool(np.all(np.asarray(final.alive))) and np.all(np.isfinite(np.asarray(final.position)))
+    assert res.reallocations >= 1                       # the lists grew while the bed formed
+    assert float(kinetic_energy(final)) < 0.05 * float(kinetic_energy(state))
+    assert res.records[-1] >= 64 * 2                    # at least two contacts per particle at the end
 
 
 def test_cli_scene_commands_and_errors(tmp_path):

@@ -79,30 +79,48 @@ def bench_scene(opts: BenchOptions):
     return scene, state
 
 
+def step_count_record(state, n_contacts, params=None):
+    """Per-step record of the benchmark: the contact count only (the peers' thermo output
+    is off between prints as well); energies are computed once at the end."""
+    return jax.numpy.sum(n_contacts)
+
+
 def run_bench(opts: BenchOptions) -> dict:
-    from ..pairs import allocate_pairs
+    """Time ``opts.steps`` steps of the benchmark scene (median of ``opts.repeats`` runs).
+
+    An untimed first run through :func:`~jaxbreak.simulate.simulate` sizes every capacity
+    (neighbour list, active pairs, wall entries; re-allocating on overflow) and compiles;
+    the timed runs repeat the same steps from the same initial state with those sizes.
+    """
+    from ..neighbors import describe_error, did_overflow
+    from ..simulate import kinetic_energy
 
     scene, state = bench_scene(opts)
     params = scene.params()
-    cfg = scene.step_config()
-    nbrs = allocate_pairs(scene, params, state)
     t0 = time.perf_counter()
-    out = run_steps(cfg, params, state, opts.steps, nbrs=nbrs)
-    jax.block_until_ready(out[0].position)
+    sized = simulate(scene, state, opts.steps, chunk_steps=opts.steps, record=step_count_record, params=params,
+                     progress=False)
     first = time.perf_counter() - t0
+    cfg, nbrs = sized.config, sized.nbrs
     times = []
     for _ in range(opts.repeats):
         t0 = time.perf_counter()
-        out = run_steps(cfg, params, state, opts.steps, nbrs=nbrs)
+        out = run_steps(cfg, params, state, opts.steps, nbrs=nbrs, record=step_count_record)
         jax.block_until_ready(out[0].position)
         times.append(time.perf_counter() - t0)
     med = float(np.median(times))
-    final, nb_final, _ = out
-    from ..neighbors import did_overflow
-
+    final, nb_final, contacts = out
+    contacts = np.asarray(contacts)
     return {"scene": "bench", "shape": opts.shape, "n": int(state.capacity), "steps": opts.steps,
             "dtype": opts.dtype, "device": str(jax.devices()[0]), "particle_steps_per_s": state.capacity * opts.steps / med,
-            "median_s": med, "compile_s": max(first - med, 0.0), "repeats": opts.repeats,
-            "neighbor_overflow": bool(did_overflow(nb_final.nbrs)), "errors": int(final.errors),
-            "max_neighbors": int(nbrs.nbrs.idx.shape[1]), "kinetic_energy_J": float(
-                0.5 * np.sum(np.asarray(final.mass) * np.sum(np.asarray(final.velocity) ** 2, 1)))}
+            "median_s": med, "compile_s": max(first - med * (1 + sized.reallocations), 0.0), "repeats": opts.repeats,
+            "neighbor_overflow": bool(did_overflow(nb_final.nbrs)), "neighbor_errors": describe_error(nb_final.nbrs),
+            "errors": int(final.errors), "reallocations": sized.reallocations,
+            "max_neighbors": int(nbrs.nbrs.idx.shape[1]),
+            "active_pair_capacity": None if nbrs.active_slots is None else int(nbrs.active_slots.shape[0]),
+            "max_active_pairs": int(nb_final.max_active), "wall_capacity": cfg.wall_capacity,
+            # contacts per particle (pairs count for both partners, walls once)
+            "coordination_mean": float(contacts.mean() / state.capacity),
+            "coordination_final": float(contacts[-1] / state.capacity),
+            "alive": int(np.sum(np.asarray(final.alive))),
+            "kinetic_energy_J": float(kinetic_energy(final))}
