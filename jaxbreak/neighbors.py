@@ -58,6 +58,8 @@ Error bits (``nbrs.error``, an ``int32`` scalar):
 * ``CONTACT_OVERFLOW``: set by the force code (``jaxbreak.pairs``), not by the list:
   more candidate pairs had overlapping bounding spheres than its active-pair capacity
   (the compacted list the narrow phase runs on).
+* ``WALL_LIST_OVERFLOW``: set by ``jaxbreak.pairs`` at a build: more particle-plane
+  entries within reach than the wall list holds.
 
 Rebuild criterion (:func:`needs_rebuild`): an alive particle moved by more than
 ``skin / 2`` since the last build (radius growth counts as motion), or the alive mask
@@ -117,6 +119,7 @@ __all__ = [
     "INVALID_INPUT",
     "OUTSIDE_GRID",
     "CONTACT_OVERFLOW",
+    "WALL_LIST_OVERFLOW",
     "OVERFLOW_BITS",
     "compact_mask",
 ]
@@ -127,8 +130,10 @@ RADIUS_OVERFLOW = 4
 INVALID_INPUT = 8
 OUTSIDE_GRID = 16
 CONTACT_OVERFLOW = 32
+WALL_LIST_OVERFLOW = 64
 #: the bits that mean "the list may be missing pairs"; OUTSIDE_GRID is a warning only.
-OVERFLOW_BITS = NEIGHBOR_OVERFLOW | CELL_OVERFLOW | RADIUS_OVERFLOW | INVALID_INPUT | CONTACT_OVERFLOW
+OVERFLOW_BITS = (NEIGHBOR_OVERFLOW | CELL_OVERFLOW | RADIUS_OVERFLOW | INVALID_INPUT | CONTACT_OVERFLOW
+                 | WALL_LIST_OVERFLOW)
 
 _BIT_NAMES = {
     NEIGHBOR_OVERFLOW: "neighbour capacity K exceeded",
@@ -137,6 +142,7 @@ _BIT_NAMES = {
     INVALID_INPUT: "non-finite position or invalid radius of an alive particle",
     OUTSIDE_GRID: "particle outside the grid box (clamped, warning only)",
     CONTACT_OVERFLOW: "active-pair capacity exceeded (pairs whose bounding spheres overlap)",
+    WALL_LIST_OVERFLOW: "wall-list capacity exceeded (particle-plane entries within reach)",
 }
 
 # Relative safety margin between the largest pair span the grid must resolve and the

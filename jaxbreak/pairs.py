@@ -26,7 +26,8 @@ from . import narrowphase as nph
 from . import neighbors as nb
 from .contact import contact_forces
 
-__all__ = ["PairState", "allocate_pairs", "reallocate_pairs", "overflowed", "pair_stage", "pair_contacts"]
+__all__ = ["PairState", "allocate_pairs", "reallocate_pairs", "overflowed", "broad_phase", "pair_stage",
+           "pair_contacts"]
 
 
 @jax.tree_util.register_dataclass
@@ -40,6 +41,9 @@ class PairState:
     active_slots: jax.Array | None = None  # (M,) int32 flat entries evaluated at the last step;
     #                                         M = active-pair capacity (static); None: all C K
     max_active: jax.Array | None = None    # int32 scalar: most active pairs seen (for sizing)
+    wall_slots: jax.Array | None = None    # (M_w,) int32 particle-plane entries (flat i P + p) within
+    #                                         reach of a plane + skin/2 at the last build; None: per step
+    max_wall: jax.Array | None = None      # int32 scalar: most such entries seen (for sizing)
 
     @property
     def config(self):
@@ -67,8 +71,27 @@ def _count_active(nbrs, position, radius, alive) -> int:
     return int(np.sum((idx < C) & alv[:C, None] & alv[idx] & (np.sum(d * d, -1) < reach * reach)))
 
 
+def _wall_reach(walls, position, radius, alive, skin):
+    """(C, P) particle-plane entries that can touch before the next rebuild: centroid
+    height below the bounding radius + skin/2 (no particle moves more than skin/2 between
+    builds, and planes do not move)."""
+    from .geometry import plane_heights
+
+    return alive[:, None] & (plane_heights(walls, position) < radius[:, None] + 0.5 * skin)
+
+
+def _capacity(value, name, auto):
+    if isinstance(value, str):
+        if value != "auto":
+            raise ValueError(f"{name} must be 'auto', None or a positive integer, got {value!r}")
+        return auto()
+    if value is not None and (isinstance(value, bool) or int(value) != value or value < 1):
+        raise ValueError(f"{name} must be 'auto', None or a positive integer, got {value!r}")
+    return value
+
+
 def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=None,
-                   capacity_multiplier: float = 1.5, active_capacity="auto") -> PairState:
+                   capacity_multiplier: float = 1.5, active_capacity="auto", wall_capacity="auto") -> PairState:
     """Host side: size and build the first neighbour list for ``state``.
 
     Args:
@@ -78,6 +101,10 @@ def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=No
         C/4 and ``capacity_multiplier`` x the current count (at most C K); None: evaluate all
         C K candidates (no compaction).  Overflow sets ``CONTACT_OVERFLOW`` (the runner
         re-allocates and re-runs the chunk).
+      wall_capacity: length M_w of the particle-plane list rebuilt with the neighbour list
+        (entries within reach of a plane + skin/2); "auto": the larger of C/8 and
+        ``capacity_multiplier`` x the current count; None: the wall stage selects its
+        entries itself every step.  Overflow sets ``WALL_LIST_OVERFLOW``.
     """
     radius = np.asarray(_radii(params, state))
     lo, hi = (None, None) if scene.domain is None else scene.domain
@@ -86,33 +113,53 @@ def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=No
                        max_radius=max(s.radius for s in scene.all_shapes),
                        max_neighbors=max_neighbors, cell_capacity=cell_capacity)
     C, K = nbrs.idx.shape
-    if isinstance(active_capacity, str):
-        if active_capacity != "auto":
-            raise ValueError(f"active_capacity must be 'auto', None or a positive integer, got {active_capacity!r}")
-        count = _count_active(nbrs, state.position, radius, state.alive)
-        active_capacity = max(math.ceil(C / 4), math.ceil(capacity_multiplier * count), 1)
-    slots = None
-    if active_capacity is not None:
-        if isinstance(active_capacity, bool) or int(active_capacity) != active_capacity or active_capacity < 1:
-            raise ValueError(f"active_capacity must be 'auto', None or a positive integer, got {active_capacity!r}")
-        slots = jnp.full((min(int(active_capacity), C * K),), C * K, jnp.int32)
-    return PairState(nbrs=nbrs, spring=jnp.zeros((C, K, 3), state.dtype), partner=nbrs.idx,
-                     active_slots=slots, max_active=jnp.zeros((), jnp.int32))
+    active_capacity = _capacity(active_capacity, "active_capacity", lambda: max(
+        math.ceil(C / 4), math.ceil(capacity_multiplier * _count_active(nbrs, state.position, radius, state.alive)), 1))
+    slots = None if active_capacity is None else jnp.full((min(int(active_capacity), C * K),), C * K, jnp.int32)
+    P = len([w for w in scene.walls if w.kind == "plane"]) if scene.effects.walls else 0
+    wall_slots = None
+    if P:
+        reach = lambda: int(np.sum(np.asarray(_wall_reach(params.walls, state.position, radius, state.alive,
+                                                           nbrs.config.skin))))
+        wall_capacity = _capacity(wall_capacity, "wall_capacity",
+                                  lambda: max(math.ceil(C / 8), math.ceil(capacity_multiplier * reach()), 1))
+        if wall_capacity is not None:
+            wall_slots = jnp.full((min(int(wall_capacity), C * P),), C * P, jnp.int32)
+    pstate = PairState(nbrs=nbrs, spring=jnp.zeros((C, K, 3), state.dtype), partner=nbrs.idx,
+                       active_slots=slots, max_active=jnp.zeros((), jnp.int32),
+                       wall_slots=wall_slots, max_wall=jnp.zeros((), jnp.int32))
+    return _build_wall_list(params, pstate, state.position, jnp.asarray(radius), state.alive)
+
+
+def _build_wall_list(params, pstate: PairState, position, radius, alive) -> PairState:
+    """Re-select the particle-plane entries (at a neighbour-list build)."""
+    if pstate.wall_slots is None:
+        return pstate
+    reach = _wall_reach(params.walls, position, radius, alive, pstate.nbrs.config.skin)
+    slots, count = nb.compact_mask(reach, pstate.wall_slots.shape[0])
+    bit = jnp.where(count > slots.shape[0], nb.WALL_LIST_OVERFLOW, 0).astype(jnp.int32)
+    return dataclasses.replace(pstate, wall_slots=slots, max_wall=jnp.maximum(pstate.max_wall, count),
+                               nbrs=dataclasses.replace(pstate.nbrs, error=pstate.nbrs.error | bit))
 
 
 def reallocate_pairs(scene, params, state, old: PairState) -> PairState:
-    """After an overflow: twice the capacity that overflowed (neighbour list and cells, or
-    the active-pair list), the others kept at least as large as in ``old``."""
+    """After an overflow: twice the capacity that overflowed (neighbour list and cells, the
+    active-pair list or the wall list), the others kept at least as large as in ``old``."""
     cfg = old.nbrs.config
     err = int(old.nbrs.error)
-    grow_list = bool(err & (nb.OVERFLOW_BITS & ~nb.CONTACT_OVERFLOW))
+    grow_list = bool(err & (nb.OVERFLOW_BITS & ~(nb.CONTACT_OVERFLOW | nb.WALL_LIST_OVERFLOW)))
     k = 2 * cfg.max_neighbors if grow_list else cfg.max_neighbors
     cells = (2 if grow_list else 1) * cfg.cell_capacity if cfg.method == "cell" else None
-    active = None
-    if old.active_slots is not None:
-        m = old.active_slots.shape[0]
-        active = max(2 * m if err & nb.CONTACT_OVERFLOW else m, int(old.max_active))
-    return allocate_pairs(scene, params, state, max_neighbors=k, cell_capacity=cells, active_capacity=active)
+
+    def grown(slots, seen, bit):
+        if slots is None:
+            return None
+        m = slots.shape[0]
+        return max(2 * m if err & bit else m, int(seen))
+
+    return allocate_pairs(scene, params, state, max_neighbors=k, cell_capacity=cells,
+                          active_capacity=grown(old.active_slots, old.max_active, nb.CONTACT_OVERFLOW),
+                          wall_capacity=grown(old.wall_slots, old.max_wall, nb.WALL_LIST_OVERFLOW))
 
 
 def overflowed(pstate: PairState):
@@ -224,17 +271,31 @@ def pair_entries(pstate: "PairState", idx, position, bounding_radius, alive):
     return jnp.where(live, flat // K, C), jnp.where(live, _pad(j_all)[jnp.minimum(flat, C * K)], C), flat, count
 
 
+def broad_phase(cfg, params, state, geo, pstate: PairState) -> PairState:
+    """Rebuild the neighbour list if a particle moved more than skin/2 or ``alive``
+    changed; on a rebuild, move the springs to their partners' new rows and re-select the
+    particle-plane entries."""
+    C = state.capacity
+    nbrs = nb.maybe_update(pstate.nbrs, state.position, geo.radius, state.alive)
+
+    def rebuilt():
+        spring = _rematch(pstate.spring, pstate.partner, nbrs.idx, C)
+        new = dataclasses.replace(pstate, nbrs=nbrs, spring=spring, partner=nbrs.idx)
+        return _build_wall_list(params, new, state.position, geo.radius, state.alive)
+
+    return jax.lax.cond(nbrs.build_count != pstate.nbrs.build_count, rebuilt,
+                        lambda: dataclasses.replace(pstate, nbrs=nbrs))
+
+
 def pair_stage(cfg, params, state, geo, pstate: PairState):
-    """Forces from particle pairs: (force, torque, cf, n_contacts, new PairState)."""
+    """Forces from particle pairs (after :func:`broad_phase`): (force, torque, cf,
+    n_contacts, new PairState)."""
     from .simulate import _pair_params, accumulate
 
     C = state.capacity
-    nbrs = nb.maybe_update(pstate.nbrs, state.position, geo.radius, state.alive)
+    nbrs, spring = pstate.nbrs, pstate.spring
     idx = nbrs.idx
     K = idx.shape[1]
-    # springs follow their partners only when the list was rebuilt (else it is the same list)
-    spring = jax.lax.cond(nbrs.build_count != pstate.nbrs.build_count,
-                          lambda: _rematch(pstate.spring, pstate.partner, idx, C), lambda: pstate.spring)
     i, j, flat, count = pair_entries(pstate, idx, state.position, geo.radius, state.alive)
     slots, max_active = pstate.active_slots, pstate.max_active
     if slots is not None:
@@ -266,5 +327,5 @@ def pair_stage(cfg, params, state, geo, pstate: PairState):
         jnp.concatenate([fn, fn]), jnp.concatenate([depth > 0, depth > 0]), C)
     # candidates not evaluated cannot touch: their springs are dropped (zero)
     spring = jnp.zeros((C * K, 3), s_out.dtype).at[flat].set(s_out, mode="drop").reshape(C, K, 3)
-    return force, torque, cf, n_contacts, PairState(nbrs=nbrs, spring=spring, partner=idx,
-                                                    active_slots=slots, max_active=max_active)
+    return force, torque, cf, n_contacts, dataclasses.replace(pstate, nbrs=nbrs, spring=spring, active_slots=slots,
+                                                              max_active=max_active)

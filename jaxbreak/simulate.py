@@ -88,15 +88,21 @@ def accumulate(index, force, torque, normal_force, touching, n: int):
     return acc[:, :3], acc[:, 3:6], acc[:, 6], jnp.round(acc[:, 7]).astype(jnp.int32)
 
 
-def _plane_stage(cfg: StepConfig, params: SceneParams, state: ParticleState, geo: _Geometry):
-    """Plane/rectangle walls on the (particle, plane) entries whose bounding sphere reaches
-    the plane (all C x P when ``cfg.wall_capacity`` is None)."""
+def _plane_stage(cfg: StepConfig, params: SceneParams, state: ParticleState, geo: _Geometry, wall_list=None):
+    """Plane/rectangle walls on a list of (particle, plane) entries: ``wall_list`` (flat
+    entries selected at the last neighbour-list build, see :func:`jaxbreak.pairs.broad_phase`),
+    else those whose bounding sphere reaches the plane now (``cfg.wall_capacity``), else
+    all C x P."""
     walls = params.walls
     C, P = state.capacity, cfg.n_planes
-    part, plane, flat, count = plane_entries(walls, state.position, geo.radius, state.alive, cfg.wall_capacity)
     errors = state.errors
-    if cfg.wall_capacity is not None:
-        errors = errors | jnp.where(count > cfg.wall_capacity, ErrorCode.WALL_OVERFLOW, 0).astype(jnp.int32)
+    if wall_list is not None:
+        flat = wall_list
+        part, plane = jnp.where(flat < C * P, flat // P, C), flat % P
+    else:
+        part, plane, flat, count = plane_entries(walls, state.position, geo.radius, state.alive, cfg.wall_capacity)
+        if cfg.wall_capacity is not None:
+            errors = errors | jnp.where(count > cfg.wall_capacity, ErrorCode.WALL_OVERFLOW, 0).astype(jnp.int32)
     take = lambda x: pad_row(x)[part]
     pos, vel, omega = take(state.position), take(state.velocity), take(state.angular_velocity)
     verts = None if geo.vertices is None else take(geo.vertices)
@@ -139,11 +145,11 @@ def _mesh_stage(cfg: StepConfig, params: SceneParams, state: ParticleState, geo:
     return out, springs, errors
 
 
-def wall_stage(cfg: StepConfig, params: SceneParams, state: ParticleState, geo: _Geometry):
+def wall_stage(cfg: StepConfig, params: SceneParams, state: ParticleState, geo: _Geometry, wall_list=None):
     """Forces from walls: (force (C,3), torque (C,3), cf (C,), n_contacts (C,), springs, errors)."""
     totals, springs = None, []
     if cfg.n_planes:
-        totals, s, errors = _plane_stage(cfg, params, state, geo)
+        totals, s, errors = _plane_stage(cfg, params, state, geo, wall_list)
         state = state.replace(errors=errors)
         springs.append(s)
     if cfg.n_patches:
@@ -222,8 +228,13 @@ def make_step(cfg: StepConfig) -> Callable:
         cf = jnp.zeros_like(state.mass)
         n_contacts = jnp.zeros(state.capacity, jnp.int32)
         geo = particle_geometry(cfg, params, state)
+        if e.particle_contact:
+            from .pairs import broad_phase
+
+            nbrs = broad_phase(cfg, params, state, geo, nbrs)
         if e.walls and cfg.n_walls:
-            f, t, c, n, springs, errors = wall_stage(cfg, params, state, geo)
+            wall_list = nbrs.wall_slots if e.particle_contact else None
+            f, t, c, n, springs, errors = wall_stage(cfg, params, state, geo, wall_list)
             force, torque, cf, n_contacts = force + f, torque + t, cf + c, n_contacts + n
             state = state.replace(wall_spring=springs, errors=errors)
         if e.particle_contact:
@@ -341,8 +352,10 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
       output: HDF5 path for frames + records + summary (written atomically).
       max_neighbors: initial neighbour-list width K (default: measured on ``state``); the
         runner doubles it and re-runs the chunk whenever the list overflows.
-      wall_capacity: length of the compacted list of particle-plane entries in reach
-        ("auto": :func:`wall_capacity_for`; None: evaluate all C x P).
+      wall_capacity: length of the list of particle-plane entries in reach ("auto", an int,
+        or None: evaluate all C x P).  With particle contacts the list is re-selected at
+        each neighbour-list build (entries within reach + skin/2, see
+        :func:`jaxbreak.pairs.allocate_pairs`), else every step (:func:`wall_capacity_for`).
       active_capacity: length of the compacted list of particle pairs whose bounding
         spheres overlap ("auto", None or an int; see :func:`jaxbreak.pairs.allocate_pairs`).
       Every capacity that overflows is doubled and its chunk re-run (never a silent loss).
@@ -358,7 +371,10 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
     if scene.effects.particle_contact:
         from .pairs import allocate_pairs
 
-        nbrs = allocate_pairs(scene, params, state, max_neighbors=max_neighbors, active_capacity=active_capacity)
+        # the wall list is rebuilt with the neighbour list (no per-step selection)
+        nbrs = allocate_pairs(scene, params, state, max_neighbors=max_neighbors, active_capacity=active_capacity,
+                              wall_capacity=wall_capacity)
+        wall_capacity = None
     cfg = scene.step_config()   # the neighbour list's static sizes live in its own pytree
     if wall_capacity == "auto":
         wall_capacity = wall_capacity_for(cfg, params, state)

@@ -42,7 +42,7 @@ def test_prefix_sum_is_exact():
     np.testing.assert_array_equal(np.asarray(got), np.cumsum(counts))
 
 
-def _mixed_scene():
+def _mixed_scene(particle_contact=True):
     """Spheres and boxes falling into a box with a one-sided shelf (rectangle) inside."""
     p = mat.Material("particle", 1455.0, 0.25, 1e7)
     inter = {("particle", "steel"): mat.Interaction(0.5, 0.5, 0.0, stiffness=1e6),
@@ -50,7 +50,7 @@ def _mixed_scene():
     walls = box_walls([0, 0, 0], [0.2, 0.2, 0.6], material=1)
     walls.append(rectangle([0.1, 0.05, 0.08], [0, 0, 1], [1, 0, 0], [0.1, 0.05], material=1, name="shelf"))
     scene = Scene(shapes=[sphere(0.02), box([0.03, 0.025, 0.02])], materials=[p, mat.STEEL], interactions=inter,
-                  walls=walls, effects=Effects(particle_contact=True), stiffness=1e6, dt=1.5e-5, dtype="float64",
+                  walls=walls, effects=Effects(particle_contact=particle_contact), stiffness=1e6, dt=1.5e-5, dtype="float64",
                   exact_polyhedra=False, domain=((-0.05, -0.05, -0.05), (0.25, 0.25, 0.7)))
     rng = np.random.default_rng(0)
     g = np.arange(3) * 0.06 + 0.04
@@ -61,31 +61,51 @@ def _mixed_scene():
     return scene, state
 
 
+def _assert_same_motion(run, ref):
+    assert int(run.state.errors) == 0
+    np.testing.assert_allclose(np.asarray(run.state.position), np.asarray(ref.state.position), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(run.state.velocity), np.asarray(ref.state.velocity), rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(np.asarray(run.state.wall_spring != 0), np.asarray(ref.state.wall_spring != 0))
+
+
 def test_compacted_walls_and_pairs_equal_all_entries_and_recover_from_overflow():
+    """With particle contacts the wall list is re-selected at each neighbour-list build and
+    the pairs whose bounding spheres overlap are compacted every step."""
     scene, state = _mixed_scene()
     ref = simulate(scene, state, 6000, chunk_steps=2000, wall_capacity=None, active_capacity=None)
-    assert ref.config.wall_capacity is None and ref.nbrs.active_slots is None
-    # capacities of one entry: both lists overflow, the runner doubles them and re-runs chunks
-    small = simulate(scene, state, 6000, chunk_steps=2000, wall_capacity=1, active_capacity=1)
-    assert small.reallocations >= 4
-    assert small.config.wall_capacity > 1 and small.nbrs.active_slots.shape[0] > 1
-    auto = simulate(scene, state, 6000, chunk_steps=2000)
+    assert ref.nbrs.wall_slots is None and ref.nbrs.active_slots is None
     touching = np.asarray(ref.state.position)[:18, 2] < 0.05      # many rest on the floor or shelf
     assert touching.sum() >= 3
-    for run in (small, auto):
-        assert int(run.state.errors) == 0
-        np.testing.assert_allclose(np.asarray(run.state.position), np.asarray(ref.state.position), rtol=0, atol=1e-12)
-        np.testing.assert_allclose(np.asarray(run.state.velocity), np.asarray(ref.state.velocity), rtol=0, atol=1e-9)
-        np.testing.assert_array_equal(np.asarray(run.state.wall_spring != 0), np.asarray(ref.state.wall_spring != 0))
+    # capacities of one entry: both lists overflow, the runner doubles them and re-runs chunks
+    small = simulate(scene, state, 6000, chunk_steps=2000, wall_capacity=1, active_capacity=1)
+    assert small.reallocations >= 2
+    assert small.nbrs.wall_slots.shape[0] > 1 and small.nbrs.active_slots.shape[0] > 1
+    for run in (small, simulate(scene, state, 6000, chunk_steps=2000)):
+        _assert_same_motion(run, ref)
+
+
+def test_walls_only_scene_selects_entries_every_step():
+    """Without a neighbour list the wall stage compacts the entries in reach every step."""
+    scene, state = _mixed_scene(particle_contact=False)
+    ref = simulate(scene, state, 6000, chunk_steps=2000, wall_capacity=None)
+    assert ref.config.wall_capacity is None
+    small = simulate(scene, state, 6000, chunk_steps=2000, wall_capacity=1)
+    assert small.reallocations >= 2 and small.config.wall_capacity > 1
+    for run in (small, simulate(scene, state, 6000, chunk_steps=2000)):
+        _assert_same_motion(run, ref)
 
 
 def test_wall_overflow_is_never_silent():
-    scene, state = _mixed_scene()
+    scene, state = _mixed_scene(particle_contact=False)
     cfg, params = scene.step_config(), scene.params()
     assert wall_capacity_for(cfg, params, state) >= 1
-    tiny = dataclasses.replace(cfg, wall_capacity=1)
-    final, _, _ = run_steps(tiny, params, state, 2000, nbrs=allocate_pairs(scene, params, state))
+    final, _, _ = run_steps(dataclasses.replace(cfg, wall_capacity=1), params, state, 2000)
     assert int(final.errors) & ErrorCode.WALL_OVERFLOW
     with pytest.raises(SimulationError, match="wall-contact capacity"):
         # the runner re-runs an overflowing chunk, unless the input already carries the bit
         simulate(scene, final, 10)
+    # with particle contacts: the list selected at each build raises its own sticky bit
+    scene, state = _mixed_scene()
+    cfg, params = scene.step_config(), scene.params()
+    _, nbrs, _ = run_steps(cfg, params, state, 2000, nbrs=allocate_pairs(scene, params, state, wall_capacity=1))
+    assert int(nbrs.nbrs.error) & nb.WALL_LIST_OVERFLOW and bool(nb.did_overflow(nbrs.nbrs))
