@@ -14,7 +14,7 @@ import jax.numpy as jnp
 
 from .neighbors import compact_mask
 
-__all__ = ["plane_contacts", "plane_entries", "world_vertices"]
+__all__ = ["plane_contacts", "plane_entries", "plane_heights", "plane_reach", "world_vertices"]
 
 
 def world_vertices(position, rotation, body_vertices):
@@ -34,6 +34,13 @@ def plane_heights(walls, position):
             + position[:, None, 2] * n[None, :, 2]) - offset[None, :]
 
 
+def plane_reach(walls, position, bounding_radius, alive, margin=0.0):
+    """(C, P) bool: alive particles whose centroid is less than bounding radius + ``margin``
+    (scalar or (C,)) [m] above a plane — the only entries that can touch it within that margin."""
+    reach = jnp.asarray(bounding_radius) + jnp.asarray(margin)
+    return jnp.asarray(alive)[:, None] & (plane_heights(walls, position) < reach[:, None])
+
+
 def plane_entries(walls, position, bounding_radius, alive, capacity: int | None):
     """The (particle, plane) entries the wall stage evaluates.
 
@@ -50,8 +57,7 @@ def plane_entries(walls, position, bounding_radius, alive, capacity: int | None)
     if capacity is None:
         flat = jnp.arange(C * P, dtype=jnp.int32)
         return flat // P, flat % P, flat, jnp.zeros((), jnp.int32)
-    reach = alive[:, None] & (plane_heights(walls, position) < bounding_radius[:, None])
-    flat, count = compact_mask(reach, capacity)
+    flat, count = compact_mask(plane_reach(walls, position, bounding_radius, alive), capacity)
     particle = jnp.where(flat < C * P, flat // P, C)
     return particle, flat % P, flat, count
 

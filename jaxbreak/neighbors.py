@@ -122,6 +122,8 @@ __all__ = [
     "WALL_LIST_OVERFLOW",
     "OVERFLOW_BITS",
     "compact_mask",
+    "pad_row",
+    "resolve_capacity",
 ]
 
 NEIGHBOR_OVERFLOW = 1
@@ -273,11 +275,30 @@ def compact_pairs(nbrs: NeighborList, max_pairs: int):
     if isinstance(max_pairs, bool) or int(max_pairs) != max_pairs or int(max_pairs) < 1:
         raise ValueError(f"max_pairs must be a positive integer, got {max_pairs!r}")
     max_pairs = int(max_pairs)
-    c = nbrs.config.capacity
-    i, j, m = pair_indices(nbrs)
-    both = jnp.stack([i, j])  # (2, C*K) rows compacted with the same mask
-    out, n = _compact(both, jnp.broadcast_to(m, both.shape), max_pairs, c)
-    return out[0], out[1], out[1] < c, n[0] > max_pairs
+    c, k = nbrs.idx.shape
+    slots, count = compact_mask(pair_mask(nbrs), max_pairs)
+    live = slots < c * k
+    i = jnp.where(live, slots // k, c)
+    j = jnp.where(live, pad_row(nbrs.idx.reshape(-1))[slots], c)
+    return i, j, live, count > max_pairs
+
+
+def pad_row(x):
+    """``x`` with one dummy row appended, so that the sentinel index (the length) is a
+    valid gather for lists padded with it."""
+    return jnp.concatenate([x, x[:1]], 0)
+
+
+def resolve_capacity(value, name: str, auto):
+    """Host: a capacity option: "auto" -> ``auto()``, None -> None, else a positive int
+    (anything else is a ValueError naming ``name``)."""
+    if isinstance(value, str):
+        if value != "auto":
+            raise ValueError(f"{name} must be 'auto', None or a positive integer, got {value!r}")
+        return auto()
+    if value is not None and (isinstance(value, bool) or int(value) != value or value < 1):
+        raise ValueError(f"{name} must be 'auto', None or a positive integer, got {value!r}")
+    return None if value is None else int(value)
 
 
 _PREFIX_BLOCK = 128

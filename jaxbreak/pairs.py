@@ -25,6 +25,7 @@ import numpy as np
 from . import narrowphase as nph
 from . import neighbors as nb
 from .contact import contact_forces
+from .geometry import plane_reach
 
 __all__ = ["PairState", "allocate_pairs", "reallocate_pairs", "overflowed", "broad_phase", "pair_stage",
            "pair_contacts"]
@@ -61,35 +62,6 @@ def _skin(scene) -> float:
     return 0.2 * max(s.radius for s in scene.all_shapes)
 
 
-def _count_active(nbrs, position, radius, alive) -> int:
-    """Host: candidates of the list whose bounding spheres overlap now."""
-    idx = np.asarray(nbrs.idx)
-    C = idx.shape[0]
-    pos, rad, alv = (np.concatenate([np.asarray(a), np.asarray(a)[:1]]) for a in (position, radius, alive))
-    d = pos[idx] - pos[:C, None, :]
-    reach = rad[:C, None] + rad[idx]
-    return int(np.sum((idx < C) & alv[:C, None] & alv[idx] & (np.sum(d * d, -1) < reach * reach)))
-
-
-def _wall_reach(walls, position, radius, alive, skin):
-    """(C, P) particle-plane entries that can touch before the next rebuild: centroid
-    height below the bounding radius + skin/2 (no particle moves more than skin/2 between
-    builds, and planes do not move)."""
-    from .geometry import plane_heights
-
-    return alive[:, None] & (plane_heights(walls, position) < radius[:, None] + 0.5 * skin)
-
-
-def _capacity(value, name, auto):
-    if isinstance(value, str):
-        if value != "auto":
-            raise ValueError(f"{name} must be 'auto', None or a positive integer, got {value!r}")
-        return auto()
-    if value is not None and (isinstance(value, bool) or int(value) != value or value < 1):
-        raise ValueError(f"{name} must be 'auto', None or a positive integer, got {value!r}")
-    return value
-
-
 def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=None,
                    capacity_multiplier: float = 1.5, active_capacity="auto", wall_capacity="auto") -> PairState:
     """Host side: size and build the first neighbour list for ``state``.
@@ -113,18 +85,19 @@ def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=No
                        max_radius=max(s.radius for s in scene.all_shapes),
                        max_neighbors=max_neighbors, cell_capacity=cell_capacity)
     C, K = nbrs.idx.shape
-    active_capacity = _capacity(active_capacity, "active_capacity", lambda: max(
-        math.ceil(C / 4), math.ceil(capacity_multiplier * _count_active(nbrs, state.position, radius, state.alive)), 1))
-    slots = None if active_capacity is None else jnp.full((min(int(active_capacity), C * K),), C * K, jnp.int32)
+    count = lambda: int(jnp.sum(_bounding_overlap(nbrs.idx, state.position, jnp.asarray(radius), state.alive)))
+    active_capacity = nb.resolve_capacity(active_capacity, "active_capacity", lambda: max(
+        math.ceil(C / 4), math.ceil(capacity_multiplier * count()), 1))
+    slots = None if active_capacity is None else jnp.full((min(active_capacity, C * K),), C * K, jnp.int32)
     P = len([w for w in scene.walls if w.kind == "plane"]) if scene.effects.walls else 0
     wall_slots = None
     if P:
-        reach = lambda: int(np.sum(np.asarray(_wall_reach(params.walls, state.position, radius, state.alive,
-                                                           nbrs.config.skin))))
-        wall_capacity = _capacity(wall_capacity, "wall_capacity",
-                                  lambda: max(math.ceil(C / 8), math.ceil(capacity_multiplier * reach()), 1))
+        reach = lambda: int(jnp.sum(plane_reach(params.walls, state.position, radius, state.alive,
+                                                0.5 * nbrs.config.skin)))
+        wall_capacity = nb.resolve_capacity(wall_capacity, "wall_capacity",
+                                            lambda: max(math.ceil(C / 8), math.ceil(capacity_multiplier * reach()), 1))
         if wall_capacity is not None:
-            wall_slots = jnp.full((min(int(wall_capacity), C * P),), C * P, jnp.int32)
+            wall_slots = jnp.full((min(wall_capacity, C * P),), C * P, jnp.int32)
     pstate = PairState(nbrs=nbrs, spring=jnp.zeros((C, K, 3), state.dtype), partner=nbrs.idx,
                        active_slots=slots, max_active=jnp.zeros((), jnp.int32),
                        wall_slots=wall_slots, max_wall=jnp.zeros((), jnp.int32))
@@ -135,7 +108,9 @@ def _build_wall_list(params, pstate: PairState, position, radius, alive) -> Pair
     """Re-select the particle-plane entries (at a neighbour-list build)."""
     if pstate.wall_slots is None:
         return pstate
-    reach = _wall_reach(params.walls, position, radius, alive, pstate.nbrs.config.skin)
+    # entries that can touch before the next build: no particle moves more than skin/2
+    # between builds, and planes do not move
+    reach = plane_reach(params.walls, position, radius, alive, 0.5 * pstate.nbrs.config.skin)
     slots, count = nb.compact_mask(reach, pstate.wall_slots.shape[0])
     bit = jnp.where(count > slots.shape[0], nb.WALL_LIST_OVERFLOW, 0).astype(jnp.int32)
     return dataclasses.replace(pstate, wall_slots=slots, max_wall=jnp.maximum(pstate.max_wall, count),
@@ -176,11 +151,6 @@ def _rematch(spring, old_partner, new_idx, sentinel):
     return jnp.where(found[..., None], moved, 0)
 
 
-def _pad(x):
-    """Append one dummy row so that index C (the sentinel) is a valid gather."""
-    return jnp.concatenate([x, x[:1]], 0)
-
-
 def face_sat_contact(fa, fb):
     """Fast polyhedron A - polyhedron B contact: separating axes over the face normals only.
 
@@ -216,7 +186,7 @@ def pair_contacts(cfg, params, state, geo, i, j):
 
     ``i``, ``j`` index the particle arrays padded with one dummy row (the sentinel C).
     """
-    take = lambda x, k: _pad(x)[k]
+    take = lambda x, k: nb.pad_row(x)[k]
     xi, xj = take(state.position, i), take(state.position, j)
     ri, rj = take(geo.radius, i), take(geo.radius, j)
     if not cfg.has_polyhedra:
@@ -248,6 +218,16 @@ def pair_contacts(cfg, params, state, geo, i, j):
     return depth, normal, point
 
 
+def _bounding_overlap(idx, position, bounding_radius, alive):
+    """(C, K) bool: list entries whose partner is alive and whose bounding spheres overlap."""
+    C = idx.shape[0]
+    xj, rj, aj = nb.pad_row(position)[idx], nb.pad_row(bounding_radius)[idx], nb.pad_row(alive)[idx]
+    d = xj - position[:, None, :]
+    dist2 = d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]
+    reach = bounding_radius[:, None] + rj
+    return (idx < C) & alive[:, None] & aj & (dist2 < reach * reach)
+
+
 def pair_entries(pstate: "PairState", idx, position, bounding_radius, alive):
     """The candidate pairs the narrow phase evaluates: ``(i, j, flat, count)`` (E,) each.
 
@@ -261,14 +241,10 @@ def pair_entries(pstate: "PairState", idx, position, bounding_radius, alive):
     if pstate.active_slots is None:
         flat = jnp.arange(C * K, dtype=jnp.int32)
         return flat // K, j_all, flat, jnp.zeros((), jnp.int32)
-    xj, rj, aj = _pad(position)[idx], _pad(bounding_radius)[idx], _pad(alive)[idx]
-    d = xj - position[:, None, :]
-    dist2 = d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]
-    reach = bounding_radius[:, None] + rj
-    overlap = (idx < C) & alive[:, None] & aj & (dist2 < reach * reach)
-    flat, count = nb.compact_mask(overlap, pstate.active_slots.shape[0])
+    flat, count = nb.compact_mask(_bounding_overlap(idx, position, bounding_radius, alive),
+                                  pstate.active_slots.shape[0])
     live = flat < C * K
-    return jnp.where(live, flat // K, C), jnp.where(live, _pad(j_all)[jnp.minimum(flat, C * K)], C), flat, count
+    return jnp.where(live, flat // K, C), jnp.where(live, nb.pad_row(j_all)[jnp.minimum(flat, C * K)], C), flat, count
 
 
 def broad_phase(cfg, params, state, geo, pstate: PairState) -> PairState:
@@ -302,11 +278,11 @@ def pair_stage(cfg, params, state, geo, pstate: PairState):
         overflow = count > slots.shape[0]
         nbrs = dataclasses.replace(nbrs, error=nbrs.error | jnp.where(overflow, nb.CONTACT_OVERFLOW, 0).astype(jnp.int32))
         slots, max_active = flat, jnp.maximum(max_active, count)
-    alive = _pad(state.alive)
+    alive = nb.pad_row(state.alive)
     valid = (j < C) & alive[i] & alive[j]
     depth, normal, point = pair_contacts(cfg, params, state, geo, i, j)
     depth = jnp.where(valid, depth, -1)
-    take = lambda x, k: _pad(x)[k]
+    take = lambda x, k: nb.pad_row(x)[k]
     x_i, x_j = take(state.position, i), take(state.position, j)
     w_i, w_j = take(state.angular_velocity, i), take(state.angular_velocity, j)
     arm_i, arm_j = point - x_i, point - x_j
@@ -317,7 +293,7 @@ def pair_stage(cfg, params, state, geo, pstate: PairState):
     m_eff = m_i * m_j / (m_i + m_j)
     r_eff = r_i * r_j / (r_i + r_j)
     p = _pair_params(params.pairs, take(state.material_id, i), take(state.material_id, j))
-    s_in = _pad(spring.reshape(C * K, 3))[flat]
+    s_in = nb.pad_row(spring.reshape(C * K, 3))[flat]
     f, tau_roll, fn, s_out = contact_forces(cfg.law, p, depth, normal, v_j - v_i, w_j - w_i, m_eff, r_eff,
                                             s_in, cfg.dt)
     # one scatter for both partners: B (j) gets +F, A (i) gets -F, each with its lever arm

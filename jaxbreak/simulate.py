@@ -27,7 +27,8 @@ import numpy as np
 
 from . import quaternion as quat
 from .contact import ContactParams, contact_forces
-from .geometry import plane_contacts, plane_entries, plane_heights, world_vertices
+from .geometry import plane_contacts, plane_entries, plane_reach, world_vertices
+from .neighbors import pad_row, resolve_capacity
 from .scene import Scene, SceneParams, StepConfig
 from .state import ErrorCode, ParticleState, describe_errors
 
@@ -69,11 +70,6 @@ def particle_geometry(cfg: StepConfig, params: SceneParams, state: ParticleState
     return _Geometry(rot, shapes.radius[state.shape_id], shapes.is_sphere[state.shape_id], verts)
 
 
-def pad_row(x):
-    """Append one dummy row so that index C (the sentinel of compacted lists) is a valid gather."""
-    return jnp.concatenate([x, x[:1]], 0)
-
-
 def scatter_rows(index, values, n: int):
     """(n, D) sums of the rows of ``values`` (E, D) by ``index`` (E,); index n is dropped."""
     return jnp.zeros((n, values.shape[1]), values.dtype).at[index].add(values, mode="drop")
@@ -106,12 +102,12 @@ def _plane_stage(cfg: StepConfig, params: SceneParams, state: ParticleState, geo
     take = lambda x: pad_row(x)[part]
     pos, vel, omega = take(state.position), take(state.velocity), take(state.angular_velocity)
     verts = None if geo.vertices is None else take(geo.vertices)
-    depth, normal, point = plane_contacts(walls, plane, pos, take(geo.radius), take(geo.is_sphere), verts)
+    radius = take(geo.radius)
+    depth, normal, point = plane_contacts(walls, plane, pos, radius, take(geo.is_sphere), verts)
     depth = jnp.where(take(state.alive), depth, -1)
     arm = point - pos
     v_rel = vel + jnp.cross(omega, arm) - walls.plane_velocity[plane]
     p = _pair_params(params.pairs, take(state.material_id), walls.plane_material[plane])
-    radius = take(geo.radius)
     spring = pad_row(state.wall_spring[:, :P].reshape(C * P, 3))[flat]
     f, tau_roll, fn, spring = contact_forces(cfg.law, p, depth, normal, v_rel, omega, take(state.mass), radius,
                                              spring, cfg.dt)
@@ -304,9 +300,8 @@ def wall_capacity_for(cfg: StepConfig, params: SceneParams, state: ParticleState
     """
     if not (cfg.effects.walls and cfg.n_planes) or state.capacity == 0:
         return None
-    radius = np.asarray(params.shapes.radius)[np.asarray(state.shape_id)]
-    h = np.asarray(plane_heights(params.walls, jnp.asarray(state.position)))
-    near = int(np.sum(np.asarray(state.alive)[:, None] & (h < 2 * radius[:, None])))
+    radius = params.shapes.radius[state.shape_id]
+    near = int(jnp.sum(plane_reach(params.walls, state.position, radius, state.alive, radius)))   # within 2 r
     C, P = state.capacity, cfg.n_planes
     return int(min(C * P, max(math.ceil(C / 8), math.ceil(multiplier * near), 1)))
 
@@ -376,13 +371,9 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
                               wall_capacity=wall_capacity)
         wall_capacity = None
     cfg = scene.step_config()   # the neighbour list's static sizes live in its own pytree
-    if wall_capacity == "auto":
-        wall_capacity = wall_capacity_for(cfg, params, state)
-    elif wall_capacity is not None and (isinstance(wall_capacity, (bool, str)) or int(wall_capacity) != wall_capacity
-                                        or wall_capacity < 1):
-        raise ValueError(f"wall_capacity must be 'auto', None or a positive integer, got {wall_capacity!r}")
+    wall_capacity = resolve_capacity(wall_capacity, "wall_capacity", lambda: wall_capacity_for(cfg, params, state))
     if cfg.n_planes and wall_capacity is not None:
-        cfg = dataclasses.replace(cfg, wall_capacity=int(min(int(wall_capacity), state.capacity * cfg.n_planes)))
+        cfg = dataclasses.replace(cfg, wall_capacity=min(wall_capacity, state.capacity * cfg.n_planes))
     chunk_steps = int(min(chunk_steps, max(n_steps, 1)))
     n_chunks = math.ceil(n_steps / chunk_steps) if n_steps else 0
     if sample_every is not None:
