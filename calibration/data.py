@@ -50,6 +50,7 @@ __all__ = [
     "impact_data_from_arrays",
     "is_example_data",
     "probability_data_from_arrays",
+    "read_existing_json",
     "read_impacts_csv",
     "read_probability_csv",
 ]
@@ -456,3 +457,24 @@ def impact_data_from_arrays(masses_kg, velocities_m_s, forces_N, *,
         raise ValueError("no impacts given (empty arrays)")
     _validate_impacts(m, v, f, source)
     return ImpactData(m.copy(), v.copy(), f.copy(), source, None)
+
+
+def read_existing_json(out) -> dict | None:
+    """The JSON object in the output file ``out`` that a fit is about to update, or None
+    when ``out`` is None or missing; a file that is not a JSON object is a ValueError
+    (the fit refuses to overwrite it)."""
+    import json
+
+    if out is None or not os.path.exists(out):
+        return None
+    out = os.fspath(out)
+    with open(out, encoding="utf-8") as fh:
+        text = fh.read()
+    try:
+        d = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{out}: exists but is not valid JSON ({err}); refusing to overwrite "
+                         "it") from None
+    if not isinstance(d, dict):
+        raise ValueError(f"{out}: exists but is not a JSON object; refusing to overwrite it")
+    return d

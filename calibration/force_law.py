@@ -39,7 +39,7 @@ import numpy as np
 
 from jaxbreak.breakage_model import dumps_model_dict, load_model, write_bytes_atomic
 
-from .data import ImpactData, impact_data_from_arrays, read_impacts_csv
+from .data import ImpactData, impact_data_from_arrays, read_existing_json, read_impacts_csv
 
 __all__ = [
     "DEFAULT_RESTITUTION",
@@ -347,22 +347,10 @@ def calibrate_force_law(data, *, out=None, plot=None, b: float | None = None) ->
         plot: PNG path or ``None``.
         b: fix the exponent (see :func:`fit_force_law`).
     """
-    import json
-
     if not isinstance(data, ImpactData):
         data = read_impacts_csv(data)
     fit = fit_force_law(data.mass_kg, data.velocity_m_s, data.max_compressive_force_N, b=b)
-    existing: dict = {}
-    if out is not None and os.path.exists(out):
-        with open(out, encoding="utf-8") as fh:
-            text = fh.read()
-        try:
-            existing = json.loads(text)
-        except json.JSONDecodeError as err:
-            raise ValueError(f"{os.fspath(out)}: exists but is not valid JSON ({err}); refusing "
-                             "to overwrite it") from None
-        if not isinstance(existing, dict):
-            raise ValueError(f"{os.fspath(out)}: exists but is not a JSON object")
+    existing = read_existing_json(out) or {}
     src = os.path.basename(data.source)
     fl = fit.force_law()
     fl["provenance"] = (

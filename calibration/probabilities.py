@@ -57,7 +57,7 @@ from jaxbreak.breakage_model import (
     write_bytes_atomic,
 )
 
-from .data import ILLUSTRATIVE_NOTE, ProbabilityData, read_probability_csv
+from .data import ILLUSTRATIVE_NOTE, ProbabilityData, read_existing_json, read_probability_csv
 
 __all__ = [
     "MIN_ENERGY_METHODS",
@@ -674,23 +674,6 @@ class ProbabilitiesResult:
     summary: dict
 
 
-def _read_existing(out) -> dict | None:
-    import json
-
-    if out is None or not os.path.exists(out):
-        return None
-    with open(out, encoding="utf-8") as fh:
-        text = fh.read()
-    try:
-        d = json.loads(text)
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{out}: exists but is not valid JSON ({err}); refusing to overwrite "
-                         "it") from None
-    if not isinstance(d, dict):
-        raise ValueError(f"{out}: exists but is not a JSON object; refusing to overwrite it")
-    return d
-
-
 def _num(x) -> Any:
     x = float(x)
     return x if math.isfinite(x) else None
@@ -747,7 +730,7 @@ def calibrate_probabilities(
 
     if not isinstance(data, ProbabilityData):
         data = read_probability_csv(data)
-    existing = _read_existing(os.fspath(out) if out is not None else None)
+    existing = read_existing_json(out)
     fit = fit_probabilities(data, breakpoints=breakpoints, auto_breakpoints=auto_breakpoints,
                             min_points_per_segment=min_points_per_segment,
                             min_energy=min_energy, min_energy_method=min_energy_method)
