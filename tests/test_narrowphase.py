@@ -402,6 +402,43 @@ def test_polyhedron_polyhedron_vs_minkowski_hull(dtype, method):
     assert n_over >= 20 and set(kinds) == {"face_a", "face_b", "edge_edge"}, (n_over, kinds)
 
 
+def test_fast_face_sat_vs_brute_force_and_exact_depth():
+    """``pairs.face_sat_contact`` (the scenes' and the benchmark's polyhedron contact):
+    its depth is the brute-force minimum over the face normals of A and B of
+    ``max_A u.x - min_B u.x`` (all vertices projected, in numpy: the module skips A's own
+    projections by using face offsets); it never undercuts the exact depth (qhull of A - B)
+    and equals it when the exact axis is a face normal (vertex-face, face-face); swapping A
+    and B keeps the depth and flips the normal; separated pairs give a negative depth."""
+    from jaxbreak.pairs import face_sat_contact
+
+    pairs = random_pairs(4)
+    world = jax.jit(jax.vmap(lambda fa, fb, ra, rb, ta, tb: (
+        nph.transform_features(fa, ra, ta), nph.transform_features(fb, rb, tb))))
+    wa, wb = world(pairs.fa, pairs.fb, *(jnp.asarray(x) for x in (pairs.ra, pairs.rb, pairs.ta, pairs.tb)))
+    fast = jax.jit(jax.vmap(face_sat_contact))
+    (d, n, p), (d_sw, n_sw, _) = fast(wa, wb), fast(wb, wa)
+    kinds = set()
+    for i in range(B):
+        a, b = take(wa, i), take(wb, i)
+        va, vb = np.asarray(a["vertices"]), np.asarray(b["vertices"])
+        axes = np.concatenate([np.asarray(a["face_normals"]), -np.asarray(b["face_normals"])])
+        brute = np.min(np.max(va @ axes.T, 0) - np.min(vb @ axes.T, 0))
+        np.testing.assert_allclose(d[i], brute, atol=1e-12)
+        np.testing.assert_allclose(d_sw[i], d[i], atol=1e-12)
+        np.testing.assert_allclose(n_sw[i], -np.asarray(n[i]), atol=1e-12)
+        assert abs(np.linalg.norm(n[i]) - 1) < 1e-12 and np.all(np.isfinite(p[i]))
+        dr, nr, margin = ref_mtd(va, vb)
+        if dr > 0:
+            assert d[i] >= dr - 1e-12
+            kind = classify(nr, a, b)
+            kinds.add(kind)
+            if kind != "edge_edge":
+                np.testing.assert_allclose(d[i], dr, atol=1e-9)
+        else:
+            assert d[i] < 0
+    assert {"face_a", "face_b"} <= kinds
+
+
 def test_polyhedron_polyhedron_brute_force_directions():
     r = random_pairs(5, sep=(0.4, 1.0)).run("float64")
     for i in range(6):
