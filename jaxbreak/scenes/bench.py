@@ -118,7 +118,9 @@ def run_bench(opts: BenchOptions) -> dict:
             "errors": int(final.errors), "reallocations": sized.reallocations,
             "max_neighbors": int(nbrs.nbrs.idx.shape[1]),
             "active_pair_capacity": None if nbrs.active_slots is None else int(nbrs.active_slots.shape[0]),
-            "max_active_pairs": int(nb_final.max_active), "wall_capacity": cfg.wall_capacity,
+            "max_active_pairs": int(nb_final.max_active),
+            # particle-plane entries: the list re-selected at each neighbour-list build
+            "wall_list_capacity": None if nbrs.wall_slots is None else int(nbrs.wall_slots.shape[0]),
             # contacts per particle (pairs count for both partners, walls once)
             "coordination_mean": float(contacts.mean() / state.capacity),
             "coordination_final": float(contacts[-1] / state.capacity),
