@@ -90,14 +90,12 @@ def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=No
         math.ceil(C / 4), math.ceil(capacity_multiplier * count()), 1))
     slots = None if active_capacity is None else jnp.full((min(active_capacity, C * K),), C * K, jnp.int32)
     P = len([w for w in scene.walls if w.kind == "plane"]) if scene.effects.walls else 0
-    wall_slots = None
-    if P:
-        reach = lambda: int(jnp.sum(plane_reach(params.walls, state.position, radius, state.alive,
-                                                0.5 * nbrs.config.skin)))
-        wall_capacity = nb.resolve_capacity(wall_capacity, "wall_capacity",
-                                            lambda: max(math.ceil(C / 8), math.ceil(capacity_multiplier * reach()), 1))
-        if wall_capacity is not None:
-            wall_slots = jnp.full((min(wall_capacity, C * P),), C * P, jnp.int32)
+    reach = lambda: int(jnp.sum(plane_reach(params.walls, state.position, radius, state.alive,
+                                            0.5 * nbrs.config.skin)))
+    # validated even without planes: a bad option is an error, not ignored
+    wall_capacity = nb.resolve_capacity(wall_capacity, "wall_capacity", lambda: max(
+        math.ceil(C / 8), math.ceil(capacity_multiplier * reach()), 1) if P else None)
+    wall_slots = None if not (P and wall_capacity) else jnp.full((min(wall_capacity, C * P),), C * P, jnp.int32)
     pstate = PairState(nbrs=nbrs, spring=jnp.zeros((C, K, 3), state.dtype), partner=nbrs.idx,
                        active_slots=slots, max_active=jnp.zeros((), jnp.int32),
                        wall_slots=wall_slots, max_wall=jnp.zeros((), jnp.int32))

@@ -109,3 +109,20 @@ def test_wall_overflow_is_never_silent():
     cfg, params = scene.step_config(), scene.params()
     _, nbrs, _ = run_steps(cfg, params, state, 2000, nbrs=allocate_pairs(scene, params, state, wall_capacity=1))
     assert int(nbrs.nbrs.error) & nb.WALL_LIST_OVERFLOW and bool(nb.did_overflow(nbrs.nbrs))
+
+
+@pytest.mark.parametrize("option", ["wall_capacity", "active_capacity"])
+@pytest.mark.parametrize("value", [0, -3, 2.5, "big", True])
+def test_bad_capacity_options_name_the_parameter(option, value):
+    scene, state = _mixed_scene()
+    with pytest.raises(ValueError, match=option):
+        simulate(scene, state, 1, **{option: value})
+    no_planes = dataclasses.replace(scene, effects=dataclasses.replace(scene.effects, walls=False))
+    # an option the scene does not use is still checked
+    with pytest.raises(ValueError, match=option):
+        simulate(no_planes, no_planes.make_state(capacity=2, position=[[0, 0, 0.1], [0.1, 0, 0.1]]), 1,
+                 **{option: value})
+    walls_only, st = _mixed_scene(particle_contact=False)
+    if option == "wall_capacity":
+        with pytest.raises(ValueError, match=option):
+            simulate(walls_only, st, 1, **{option: value})
