@@ -24,9 +24,9 @@ def main():
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args()
 
-    from jaxbreak.scene import Effects
+    from jaxbreak.world.scene import Effects
     from jaxbreak.scenes.impact25 import ImpactOptions, _grid, impact_scene
-    from jaxbreak.simulate import run_steps
+    from jaxbreak.runner import run_steps
 
     opts = ImpactOptions(velocity=1.0, resolution=8)
     scene, _, _ = impact_scene(opts)

@@ -13,16 +13,16 @@ import numpy as np
 
 
 def main(steps=2000):
-    from jaxbreak.breakage import BreakageSetup
-    from jaxbreak.scene import Effects
+    from jaxbreak.breakage.setup import BreakageSetup
+    from jaxbreak.world.scene import Effects
     from jaxbreak.scenes.drop import DropOptions, drop_scene
-    from jaxbreak.pairs import allocate_pairs
-    from jaxbreak.simulate import run_steps
+    from jaxbreak.broadphase.contact_lists import allocate_pairs
+    from jaxbreak.runner import run_steps
 
-    import jaxbreak.breakage_model as bm
-    from jaxbreak.patterns import build_library
+    import jaxbreak.breakage.model as bm
+    from jaxbreak.breakage.library import build_library
     from jaxbreak.scenes.impact25 import scene_force_law
-    from jaxbreak.shapes import uv_sphere
+    from jaxbreak.world.shapes import uv_sphere
 
     classes = ("25-40", "16-25", "10-16")
     lib = build_library(uv_sphere(0.04, 8, name="25-40"), density=1455.0, size_classes=list(classes))
@@ -32,7 +32,7 @@ def main(steps=2000):
                               min_energy_J_per_kg=4.0, force_law_A=A, force_law_b=b)
     setup = BreakageSetup(lib, model3)
     base = drop_scene(DropOptions(shape="uvsphere", resolution=8, dt=2e-6), lib.templates[0].replace(size_class=None))
-    from jaxbreak.materials import Interaction
+    from jaxbreak.world.materials import Interaction
 
     pp = {("particle", "particle"): Interaction(0.75, 0.62, 0.5, stiffness=1e6)}
     full = dataclasses.replace(base, shapes=lib.templates, breakage=setup, class_names=lib.size_classes,

@@ -1,4 +1,4 @@
-"""Timings of the neighbour-list rebuild (jaxbreak.neighbors.update).
+"""Timings of the neighbour-list rebuild (jaxbreak.broadphase.neighbors.update).
 
 Default case: C = 8000 spheres of radius 40 mm on a 20^3 simple cubic lattice of spacing
 44 mm (4 mm gaps), skin 4 mm, for the cell and the dense method.  Also a polydisperse
@@ -68,7 +68,7 @@ def main():
     args = ap.parse_args()
     if args.dtype == "float64":
         jax.config.update("jax_enable_x64", True)
-    from jaxbreak import neighbors as nb
+    from jaxbreak.broadphase import neighbors as nb
 
     print(f"jax {jax.__version__}, device {jax.devices()[0]}, dtype {args.dtype}, "
           f"skin {args.skin} m, half={args.half}, median of {args.runs}")

@@ -24,7 +24,7 @@ def profile(n=8000, steps=200):
     """ms per step of the benchmark scene with stages switched off (capacities as sized by
     the runner for the full step)."""
     from jaxbreak.scenes.bench import BenchOptions, bench_scene, step_count_record
-    from jaxbreak.simulate import run_steps, simulate
+    from jaxbreak.runner import run_steps, simulate
 
     scene, state = bench_scene(BenchOptions(n=n))
     rows = []
@@ -55,9 +55,10 @@ def profile(n=8000, steps=200):
 def long_run(n=8000, steps=40_000, chunk=5_000, shape="sphere", timed_steps=2000):
     """The benchmark scene run through the runner (re-allocation on overflow), then
     ``timed_steps`` more steps timed from its final, contact-rich state."""
-    from jaxbreak.neighbors import did_overflow
+    from jaxbreak.broadphase.neighbors import did_overflow
     from jaxbreak.scenes.bench import BenchOptions, bench_scene, step_count_record
-    from jaxbreak.simulate import kinetic_energy, run_steps, simulate
+    from jaxbreak.observables import kinetic_energy
+    from jaxbreak.runner import run_steps, simulate
 
     scene, state = bench_scene(BenchOptions(n=n, shape=shape))
     t0 = time.perf_counter()

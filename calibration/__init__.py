@@ -94,7 +94,7 @@ _LAZY = {
         "expected_psd", "fit_contact", "fit_probabilities_to_psd",
         "impact_energies_from_simulation",
     ),
-    "calibration.simulate": (
+    "calibration.impacts": (
         "calibrate_force_law_simulated", "fragment_shapes", "simulate_impacts",
         "write_impacts_csv",
     ),

@@ -24,6 +24,8 @@ import os
 import sys
 import warnings
 
+from calibration.data import parse_floats
+
 PROG = "jaxbreak.calibrate"
 
 __all__ = ["main", "build_parser"]
@@ -36,23 +38,6 @@ class _UsageError(Exception):
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, no usage dump
         raise _UsageError(message)
-
-
-def _floats(text: str, what: str) -> list[float]:
-    text = text.strip()
-    if text.lower() == "none" or text == "":
-        return []
-    out = []
-    for part in text.split(","):
-        try:
-            value = float(part)
-        except ValueError:
-            raise ValueError(f"{what}: {part.strip()!r} is not a number (expected e.g. "
-                             "14,49)") from None
-        if not math.isfinite(value):
-            raise ValueError(f"{what}: {part.strip()!r} is not finite")
-        out.append(value)
-    return out
 
 
 def _per_class_option(values, what: str, convert):
@@ -81,7 +66,7 @@ def _per_class_option(values, what: str, convert):
 
 
 def _float_one(text: str, what: str) -> float:
-    vals = _floats(text, what)
+    vals = parse_floats(text, what)
     if len(vals) != 1:
         raise ValueError(f"{what}: expected one number, got {text!r}")
     return vals[0]
@@ -158,7 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "MODEL_force_law.png beside --out)")
     pf.add_argument("--no-plot", action="store_true", help="do not write a figure")
     pf.add_argument("--json", action="store_true", help="print a JSON summary to stdout")
-    from .simulate import add_simulate_arguments  # --simulate and its options
+    from calibration.impacts import add_simulate_arguments
 
     add_simulate_arguments(pf)
     return p
@@ -238,7 +223,7 @@ def _run(args) -> tuple[dict, str]:
     from .probabilities import calibrate_probabilities
 
     if args.command == "probabilities":
-        breakpoints = _per_class_option(args.breakpoints, "--breakpoints", _floats)
+        breakpoints = _per_class_option(args.breakpoints, "--breakpoints", parse_floats)
         min_energy = _per_class_option(args.min_energy, "--min-energy", _float_one)
         res = calibrate_probabilities(
             args.data, out=args.out, breakpoints=breakpoints,
@@ -247,7 +232,7 @@ def _run(args) -> tuple[dict, str]:
             min_energy_method=args.min_energy_method, mix=_parse_mix(args.mix),
             plot=_plot_path(args, ".png"), note=args.note)
         return res.summary, _human_probabilities(res)
-    from .simulate import calibrate_force_law_simulated, kwargs_from_args
+    from calibration.impacts import calibrate_force_law_simulated, kwargs_from_args
 
     sim = kwargs_from_args(args)  # {} without --simulate (and its options rejected then)
     if sim:

@@ -34,7 +34,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from jaxbreak.breakage_model import data_path, size_class_bounds
+from jaxbreak.breakage.model import data_path
+from jaxbreak.core.size_classes import check_size_classes, size_class_bounds
 
 __all__ = [
     "ENERGY_COLUMN",
@@ -208,20 +209,18 @@ def _check_class_columns(classes: Sequence[str], where: str) -> None:
     if len(set(classes)) != len(classes):
         dup = sorted({c for c in classes if list(classes).count(c) > 1})
         raise ValueError(f"{where}: duplicate size-class column(s) {dup}")
-    uppers = []
     for c in classes:
         try:
-            uppers.append(size_class_bounds(c)[1])
+            size_class_bounds(c)
         except ValueError:
             raise ValueError(
                 f"{where}: column {c!r} is not a size-class label like '25-40' or '0-6' "
                 f"(expected columns: {ENERGY_COLUMN}, then size classes coarse to fine)"
             ) from None
-    if any(b >= a for a, b in zip(uppers, uppers[1:])):
-        raise ValueError(
-            f"{where}: size-class columns must be ordered coarse to fine (strictly decreasing "
-            f"upper size), the initial class first; got {list(classes)}"
-        )
+    try:  # the same ordering rule as the model file and the pattern library
+        check_size_classes(classes, name="size-class columns")
+    except ValueError as err:
+        raise ValueError(f"{where}: {err} (the initial class first)") from None
 
 
 def _validate_fractions(energies, fractions, classes, initial, lines, source):
@@ -478,3 +477,20 @@ def read_existing_json(out) -> dict | None:
     if not isinstance(d, dict):
         raise ValueError(f"{out}: exists but is not a JSON object; refusing to overwrite it")
     return d
+
+
+def parse_floats(text: str, what: str) -> list[float]:
+    text = text.strip()
+    if text.lower() == "none" or text == "":
+        return []
+    out = []
+    for part in text.split(","):
+        try:
+            value = float(part)
+        except ValueError:
+            raise ValueError(f"{what}: {part.strip()!r} is not a number (expected e.g. "
+                             "14,49)") from None
+        if not math.isfinite(value):
+            raise ValueError(f"{what}: {part.strip()!r} is not finite")
+        out.append(value)
+    return out

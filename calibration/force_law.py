@@ -37,7 +37,8 @@ from typing import Any
 
 import numpy as np
 
-from jaxbreak.breakage_model import dumps_model_dict, load_model, write_bytes_atomic
+from jaxbreak.breakage.model import dumps_model_dict, load_model
+from jaxbreak.core.files import write_bytes_atomic
 
 from .data import ImpactData, impact_data_from_arrays, read_existing_json, read_impacts_csv
 
@@ -67,7 +68,7 @@ def hooke_damping_ratio(restitution: float) -> float:
     e = float(restitution)
     if not (math.isfinite(e) and 0.0 < e <= 1.0):
         raise ValueError(f"restitution must be in (0, 1]; got {restitution!r}")
-    from jaxbreak.materials import damping_ratio_from_restitution
+    from jaxbreak.physics.laws import damping_ratio_from_restitution
 
     return float(damping_ratio_from_restitution(np.float64(e)))
 
@@ -91,7 +92,7 @@ def hooke_peak_force_factor(zeta, *, force: str = "total"):
     if force == "spring":
         g = np.exp(-z / s * theta)  # theta = atan(s / zeta)
     elif force == "total":
-        from jaxbreak.materials import hooke_peak_force_factor as total_peak_factor
+        from jaxbreak.physics.laws import hooke_peak_force_factor as total_peak_factor
 
         g = np.asarray(total_peak_factor(z))
     else:

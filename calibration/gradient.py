@@ -315,7 +315,7 @@ def impact_energies_from_simulation(opts=None, *, velocity=None, n_particles=Non
         ``(energies (N,), masses (N,))`` float64 numpy arrays [J/kg], [kg].
     """
     if opts is not None:
-        from jaxbreak.shapes import uv_sphere
+        from jaxbreak.world.shapes import uv_sphere
 
         velocity = opts.velocity if velocity is None else velocity
         n_particles = opts.n_particles if n_particles is None else n_particles
@@ -473,10 +473,11 @@ def _drop_record(state, n_contacts, params=None):
 def sphere_stiffness_estimate(*, peak_force_N, restitution, mass_kg, velocity) -> float:
     """Hooke stiffness ``k`` with ``F_peak = v sqrt(k m) g(zeta(e))`` (exact for a sphere,
     the analytic damped oscillator with a dashpot that may pull) [N/m]."""
-    from jaxbreak import materials as mat
+    from jaxbreak.physics import laws
+    from jaxbreak.world import materials as mat
 
-    zeta = float(mat.damping_ratio_from_restitution(np.float64(restitution)))
-    g = mat.hooke_peak_force_factor(zeta)
+    zeta = float(laws.damping_ratio_from_restitution(np.float64(restitution)))
+    g = laws.hooke_peak_force_factor(zeta)
     return (float(peak_force_N) / (float(velocity) * g)) ** 2 / float(mass_kg)
 
 
@@ -507,7 +508,7 @@ class DropProblem:
     shape_name: str
 
     def observe(self, restitution, stiffness):
-        from jaxbreak.simulate import run_steps
+        from jaxbreak.runner import run_steps
 
         pairs = self.params.pairs
         e = jnp.asarray(restitution, self.dtype)
@@ -590,9 +591,10 @@ def drop_problem(*, shape="sphere", diameter: float = 0.040, density: float = 14
             ``steps_per_contact`` steps; the scan lasts until a contact at k_lo (and
             restitution >= MIN_RESOLVED_RESTITUTION) has ended.
     """
-    from jaxbreak import materials as mat
+    from jaxbreak.physics import laws
+    from jaxbreak.world import materials as mat
     from jaxbreak.scenes.drop import DropOptions, drop_scene, particle_shape
-    from jaxbreak.shapes import ShapeTemplate
+    from jaxbreak.world.shapes import ShapeTemplate
 
     try:
         lo, hi = (float(x) for x in stiffness_bounds)
@@ -619,13 +621,13 @@ def drop_problem(*, shape="sphere", diameter: float = 0.040, density: float = 14
     if tmpl.is_sphere:
         z0 = tmpl.radius + gap
     else:
-        from jaxbreak import quaternion as quat
+        from jaxbreak.core import quaternion as quat
 
         rot = np.asarray(quat.to_matrix(q / np.linalg.norm(q)))
         z0 = float(-(tmpl.vertices @ rot.T)[:, 2].min()) + gap
     state = scene.make_state(capacity=1, position=[[0.0, 0.0, z0]],
                              velocity=[[0.0, 0.0, -velocity]], orientation=q[None])
-    zeta = float(mat.damping_ratio_from_restitution(np.float64(MIN_RESOLVED_RESTITUTION)))
+    zeta = float(laws.damping_ratio_from_restitution(np.float64(MIN_RESOLVED_RESTITUTION)))
     t_long = math.pi * math.sqrt(m / lo) / math.sqrt(1 - zeta * zeta)
     n_steps = int(math.ceil((gap / velocity + 1.25 * t_long) / dt)) + 10
     return DropProblem(cfg=scene.step_config(), params=scene.params(), state=state,
@@ -711,7 +713,7 @@ def fit_contact(*, target_restitution: float, target_peak_force_N: float,
     if problem is None:
         if init_stiffness is None or stiffness_bounds is None:
             from jaxbreak.scenes.drop import DropOptions, particle_shape
-            from jaxbreak.shapes import ShapeTemplate
+            from jaxbreak.world.shapes import ShapeTemplate
 
             tmpl = shape if isinstance(shape, ShapeTemplate) else particle_shape(
                 DropOptions(shape=shape, diameter=diameter, density=density,

@@ -51,11 +51,8 @@ from typing import Any
 
 import numpy as np
 
-from jaxbreak.breakage_model import (
-    dumps_model_dict,
-    load_model,
-    write_bytes_atomic,
-)
+from jaxbreak.breakage.model import dumps_model_dict, load_model
+from jaxbreak.core.files import write_bytes_atomic
 
 from .data import ILLUSTRATIVE_NOTE, ProbabilityData, read_existing_json, read_probability_csv
 

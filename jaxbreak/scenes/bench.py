@@ -15,11 +15,11 @@ import time
 import jax
 import numpy as np
 
-from .. import materials as mat
-from ..scene import Effects, Scene
-from ..shapes import random_convex, sphere, uv_sphere
-from ..simulate import run_steps, simulate
-from ..walls import plane
+from jaxbreak.world import materials as mat
+from jaxbreak.world.scene import Effects, Scene
+from jaxbreak.world.shapes import random_convex, sphere, uv_sphere
+from jaxbreak.runner import run_steps, simulate
+from jaxbreak.world.walls import plane
 
 __all__ = ["BenchOptions", "bench_scene", "run_bench"]
 
@@ -92,8 +92,8 @@ def run_bench(opts: BenchOptions) -> dict:
     (neighbour list, active pairs, wall entries; re-allocating on overflow) and compiles;
     the timed runs repeat the same steps from the same initial state with those sizes.
     """
-    from ..neighbors import describe_error, did_overflow
-    from ..simulate import kinetic_energy
+    from jaxbreak.broadphase.neighbors import describe_error, did_overflow
+    from jaxbreak.observables import kinetic_energy
 
     scene, state = bench_scene(opts)
     params = scene.params()

@@ -14,12 +14,12 @@ import math
 
 import numpy as np
 
-from .. import materials as mat
-from ..io import snapshot_png
-from ..scene import Effects, Scene
-from ..shapes import sphere, uv_sphere
-from ..simulate import simulate
-from ..walls import mesh_walls, rectangle
+from jaxbreak.world import materials as mat
+from jaxbreak.io.plots import snapshot_png
+from jaxbreak.world.scene import Effects, Scene
+from jaxbreak.world.shapes import sphere, uv_sphere
+from jaxbreak.runner import simulate
+from jaxbreak.world.walls import mesh_walls, rectangle
 
 __all__ = ["ChuteOptions", "chute_geometry", "chute_scene", "run_chute", "TABLE5_CHUTE"]
 
@@ -112,7 +112,7 @@ def chute_scene(opts: ChuteOptions):
                   effects=Effects(gravity=True, walls=True, particle_contact=True, friction=True, rolling_friction=True),
                   law="hooke", stiffness=opts.stiffness, dtype=opts.dtype, exact_polyhedra=opts.exact_polyhedra,
                   domain=((-feed_length - 0.5, -1.0, -0.5), (3.5, 1.0, h + 1.5)))
-    from .impact25 import auto_dt
+    from jaxbreak.scenes.impact25 import auto_dt
 
     return Scene(dt=auto_dt(kwargs, opts.dt), **kwargs)
 
@@ -162,7 +162,7 @@ def run_chute(opts: ChuteOptions, *, output: str | None = None, png: str | None 
                "kinetic_energy_final_J": float(res.records["kinetic_energy"][-1]),
                "n_walls": len(scene.walls)}
     if output is not None:
-        from ..io import write_result
+        from jaxbreak.io.results import write_result
         write_result(output, res, summary=summary, scene=scene)
     if png is not None:
         snapshot_png(png, final.position, final.mass, final.alive, title=f"chute t = {float(final.time):.2f} s")

@@ -14,12 +14,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import materials as mat
-from .. import quaternion as quat
-from ..scene import Effects, Scene
-from ..shapes import ShapeTemplate, from_mesh, sphere, uv_sphere
-from ..simulate import run_steps
-from ..walls import plane
+from jaxbreak.physics import laws
+from jaxbreak.world import materials as mat
+from jaxbreak.core import quaternion as quat
+from jaxbreak.world.scene import Effects, Scene
+from jaxbreak.world.shapes import ShapeTemplate, from_mesh, sphere, uv_sphere
+from jaxbreak.runner import run_steps
+from jaxbreak.world.walls import plane
 
 __all__ = ["DropOptions", "drop_scene", "run_drop", "drop_record", "analytic_hooke", "analytic_hertz_peak"]
 
@@ -77,10 +78,10 @@ def particle_shape(opts: DropOptions) -> ShapeTemplate:
 
 def analytic_hooke(*, stiffness, mass, restitution, velocity):
     """Exact damped-oscillator figures (dashpot may pull): peak force, contact time, ζ."""
-    zeta = float(mat.damping_ratio_from_restitution(np.float64(restitution)))
+    zeta = float(laws.damping_ratio_from_restitution(np.float64(restitution)))
     omega = math.sqrt(stiffness / mass)
     return {"damping_ratio": zeta,
-            "max_compressive_force_N": velocity * math.sqrt(stiffness * mass) * mat.hooke_peak_force_factor(zeta),
+            "max_compressive_force_N": velocity * math.sqrt(stiffness * mass) * laws.hooke_peak_force_factor(zeta),
             "contact_time_s": math.pi / (omega * math.sqrt(1 - zeta * zeta)),
             "restitution": restitution}
 
@@ -203,14 +204,14 @@ def _drop_summary(opts, scene, shape, m, per, n_steps):
         ref = analytic_hooke(stiffness=opts.stiffness, mass=m, restitution=opts.restitution, velocity=opts.velocity)
         out.update(normal_stiffness_N_per_m=opts.stiffness, tangential_stiffness_N_per_m=opts.stiffness * 2 / 7,
                    damping_ratio=ref["damping_ratio"] if opts.tension else
-                   mat.hooke_no_tension_damping_ratio(opts.restitution),
+                   laws.hooke_no_tension_damping_ratio(opts.restitution),
                    dashpot_may_pull=opts.tension,
                    analytic={k: ref[k] for k in ("max_compressive_force_N", "contact_time_s")} if opts.tension else None)
     else:
         e_star = float(scene.pairs.youngs_eff[0, 1])
         out.update(effective_youngs_modulus_Pa=e_star, effective_radius_m=shape.radius,
                    effective_shear_modulus_Pa=float(scene.pairs.shear_eff[0, 1]),
-                   damping_coefficient_beta=mat.hertz_damping_coefficient(opts.restitution),
+                   damping_coefficient_beta=laws.hertz_damping_coefficient(opts.restitution),
                    analytic={"elastic_max_compressive_force_N": analytic_hertz_peak(
                        mass=m, velocity=opts.velocity, radius=shape.radius, youngs_eff=e_star)})
     return out

@@ -12,16 +12,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import materials as mat
-from ..breakage import BreakageSetup
-from ..breakage_model import default_model, load_model
-from ..patterns import build_library
-from ..scene import Effects, Scene
-from ..sensors import psd_fractions, psd_record
-from ..shapes import uv_sphere
-from ..simulate import SimulationError, run_steps
-from ..state import describe_errors, random_orientations
-from ..walls import plane
+from jaxbreak.physics import laws
+from jaxbreak.world import materials as mat
+from jaxbreak.breakage.setup import BreakageSetup
+from jaxbreak.breakage.model import default_model, load_model
+from jaxbreak.breakage.library import build_library
+from jaxbreak.world.scene import Effects, Scene
+from jaxbreak.observables import psd_fractions, psd_record
+from jaxbreak.world.shapes import uv_sphere
+from jaxbreak.runner import SimulationError, run_steps
+from jaxbreak.core.errors import describe_errors
+from jaxbreak.world.state import random_orientations
+from jaxbreak.world.walls import plane
 
 __all__ = ["ImpactOptions", "impact_scene", "run_impact", "scene_force_law"]
 
@@ -66,8 +68,8 @@ class ImpactOptions:
 def scene_force_law(stiffness: float, restitution: float) -> tuple[float, float]:
     """(A, b) of maxCF = A m^b v for a Hooke contact of constant stiffness (b = 1/2):
     the damped oscillator's peak force v √(k m) g(ζ) (dashpot may pull)."""
-    zeta = float(mat.damping_ratio_from_restitution(np.float64(restitution)))
-    return math.sqrt(stiffness) * mat.hooke_peak_force_factor(zeta), 0.5
+    zeta = float(laws.damping_ratio_from_restitution(np.float64(restitution)))
+    return math.sqrt(stiffness) * laws.hooke_peak_force_factor(zeta), 0.5
 
 
 def sinter_breakage(*, diameter, density, resolution, size_classes, levels, pattern_seed, explosion_offset,
@@ -177,6 +179,6 @@ def run_impact(opts: ImpactOptions, *, library=None, return_states: bool = False
 
 
 def _model_probs(model, energy):
-    from ..breakage_model import probabilities_at
+    from jaxbreak.breakage.model import probabilities_at
 
     return [float(x) for x in np.asarray(probabilities_at(model, energy)).reshape(-1)]

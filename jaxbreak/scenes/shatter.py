@@ -16,14 +16,14 @@ import math
 
 import numpy as np
 
-from .. import materials as mat
-from ..io import snapshot_png
-from ..scene import Effects, Scene
-from ..sensors import psd_fractions, psd_record
-from ..shapes import uv_sphere
-from ..simulate import simulate
-from ..walls import plane
-from .impact25 import DEFAULT_CLASSES, auto_dt, sinter_breakage
+from jaxbreak.world import materials as mat
+from jaxbreak.io.plots import snapshot_png
+from jaxbreak.world.scene import Effects, Scene
+from jaxbreak.observables import psd_fractions, psd_record
+from jaxbreak.world.shapes import uv_sphere
+from jaxbreak.runner import simulate
+from jaxbreak.world.walls import plane
+from jaxbreak.scenes.impact25 import DEFAULT_CLASSES, auto_dt, sinter_breakage
 
 __all__ = ["ShatterOptions", "shatter_scene", "run_shatter"]
 
@@ -106,7 +106,7 @@ def _charge(opts: ShatterOptions, rng):
 
 
 def run_shatter(opts: ShatterOptions, *, output: str | None = None, png: str | None = None, progress=None) -> dict:
-    from ..quaternion import random_np
+    from jaxbreak.core.quaternion import random_np
 
     scene, extra = shatter_scene(opts)
     rng = np.random.default_rng(opts.seed)
@@ -144,7 +144,7 @@ def run_shatter(opts: ShatterOptions, *, output: str | None = None, png: str | N
         psd = psd_fractions(np.asarray(res.records["class_mass"])[-1])
         summary["psd"] = dict(zip(scene.class_names, psd.tolist()))
     if output is not None:
-        from ..io import write_result
+        from jaxbreak.io.results import write_result
         write_result(output, res, summary=summary, scene=scene)
     if png is not None:
         snapshot_png(png, final.position, final.mass, final.alive, title=f"shatter t = {float(final.time):.3f} s",

@@ -1,0 +1,213 @@
+"""Contact lists: what the narrow phase evaluates, sized on the host and refreshed under jit.
+
+A half neighbour list (pair (i, j) in row min(i, j), :mod:`jaxbreak.broadphase.neighbors`)
+gives the candidate pairs; :class:`PairState` carries it with the per-pair tangential
+springs, the compacted list of candidates whose bounding spheres overlap (the only pairs
+the narrow phase evaluates) and the particle-plane entries within reach of a plane.
+
+The tangential spring of each pair is carried in ``PairState.spring`` (C, K, 3) next to the
+partner index it belongs to; when the list is rebuilt the springs are re-matched to the new
+rows by partner id, and a pair that is not in contact any more drops its spring.
+The list is rebuilt inside the step when a particle moved more than half the skin or the
+alive mask changed (fragments); its overflow bits are sticky and the runner re-allocates
+larger lists and re-runs the chunk.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxbreak.broadphase import neighbors as nb
+from jaxbreak.core.compaction import compact_mask, pad_row
+from jaxbreak.core.errors import ErrorCode
+from jaxbreak.core.validation import resolve_capacity
+from jaxbreak.physics.planes import plane_reach
+
+__all__ = ["PairState", "allocate_pairs", "reallocate_pairs", "overflowed", "broad_phase", "pair_entries",
+           "wall_capacity_for"]
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class PairState:
+    """Neighbour list plus per-pair contact history (lives in the scan carry)."""
+
+    nbrs: nb.NeighborList
+    spring: jax.Array        # (C, K, 3) tangential spring of row i's k-th pair
+    partner: jax.Array       # (C, K) int32 partner the spring belongs to (C = none)
+    active_slots: jax.Array | None = None  # (M,) int32 flat entries evaluated at the last step;
+    #                                         M = active-pair capacity (static); None: all C K
+    max_active: jax.Array | None = None    # int32 scalar: most active pairs seen (for sizing)
+    wall_slots: jax.Array | None = None    # (M_w,) int32 particle-plane entries (flat i P + p) within
+    #                                         reach of a plane + skin/2 at the last build; None: per step
+    max_wall: jax.Array | None = None      # int32 scalar: most such entries seen (for sizing)
+
+    @property
+    def config(self):
+        return self.nbrs.config
+
+
+def _radii(params, state):
+    return params.shapes.radius[state.shape_id]
+
+
+def _skin(scene) -> float:
+    if scene.neighbor_skin is not None:
+        return float(scene.neighbor_skin)
+    # a fifth of the largest radius: rebuilds every ~0.1 r_max of motion, small K growth
+    return 0.2 * max(s.radius for s in scene.all_shapes)
+
+
+def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=None,
+                   capacity_multiplier: float = 1.5, active_capacity="auto", wall_capacity="auto") -> PairState:
+    """Host side: size and build the first neighbour list for ``state``.
+
+    Args:
+      max_neighbors, cell_capacity: neighbour-list sizes (default: measured, x multiplier).
+      active_capacity: length M of the compacted list of candidate pairs whose bounding
+        spheres overlap, the only pairs the narrow phase evaluates; "auto": the larger of
+        C/4 and ``capacity_multiplier`` x the current count (at most C K); None: evaluate all
+        C K candidates (no compaction).  Overflow sets ``CONTACT_OVERFLOW`` (the runner
+        re-allocates and re-runs the chunk).
+      wall_capacity: length M_w of the particle-plane list rebuilt with the neighbour list
+        (entries within reach of a plane + skin/2); "auto": the larger of C/8 and
+        ``capacity_multiplier`` x the current count; None: the wall stage selects its
+        entries itself every step.  Overflow sets ``WALL_LIST_OVERFLOW``.
+    """
+    radius = np.asarray(_radii(params, state))
+    lo, hi = (None, None) if scene.domain is None else scene.domain
+    nbrs = nb.allocate(np.asarray(state.position), radius, np.asarray(state.alive), skin=_skin(scene),
+                       half=True, capacity_multiplier=capacity_multiplier, box_lower=lo, box_upper=hi,
+                       max_radius=max(s.radius for s in scene.all_shapes),
+                       max_neighbors=max_neighbors, cell_capacity=cell_capacity)
+    C, K = nbrs.idx.shape
+    count = lambda: int(jnp.sum(_bounding_overlap(nbrs.idx, state.position, jnp.asarray(radius), state.alive)))
+    active_capacity = resolve_capacity(active_capacity, "active_capacity", lambda: max(
+        math.ceil(C / 4), math.ceil(capacity_multiplier * count()), 1))
+    slots = None if active_capacity is None else jnp.full((min(active_capacity, C * K),), C * K, jnp.int32)
+    P = len([w for w in scene.walls if w.kind == "plane"]) if scene.effects.walls else 0
+    reach = lambda: int(jnp.sum(plane_reach(params.walls, state.position, radius, state.alive,
+                                            0.5 * nbrs.config.skin)))
+    # validated even without planes: a bad option is an error, not ignored
+    wall_capacity = resolve_capacity(wall_capacity, "wall_capacity", lambda: max(
+        math.ceil(C / 8), math.ceil(capacity_multiplier * reach()), 1) if P else None)
+    wall_slots = None if not (P and wall_capacity) else jnp.full((min(wall_capacity, C * P),), C * P, jnp.int32)
+    pstate = PairState(nbrs=nbrs, spring=jnp.zeros((C, K, 3), state.dtype), partner=nbrs.idx,
+                       active_slots=slots, max_active=jnp.zeros((), jnp.int32),
+                       wall_slots=wall_slots, max_wall=jnp.zeros((), jnp.int32))
+    return _build_wall_list(params, pstate, state.position, jnp.asarray(radius), state.alive)
+
+
+def _build_wall_list(params, pstate: PairState, position, radius, alive) -> PairState:
+    """Re-select the particle-plane entries (at a neighbour-list build)."""
+    if pstate.wall_slots is None:
+        return pstate
+    # entries that can touch before the next build: no particle moves more than skin/2
+    # between builds, and planes do not move
+    reach = plane_reach(params.walls, position, radius, alive, 0.5 * pstate.nbrs.config.skin)
+    slots, count = compact_mask(reach, pstate.wall_slots.shape[0])
+    bit = jnp.where(count > slots.shape[0], ErrorCode.WALL_LIST_OVERFLOW, 0).astype(jnp.int32)
+    return dataclasses.replace(pstate, wall_slots=slots, max_wall=jnp.maximum(pstate.max_wall, count),
+                               nbrs=dataclasses.replace(pstate.nbrs, error=pstate.nbrs.error | bit))
+
+
+def reallocate_pairs(scene, params, state, old: PairState) -> PairState:
+    """After an overflow: twice the capacity that overflowed (neighbour list and cells, the
+    active-pair list or the wall list), the others kept at least as large as in ``old``."""
+    cfg = old.nbrs.config
+    err = int(old.nbrs.error)
+    grow_list = bool(err & (nb.OVERFLOW_BITS & ~(ErrorCode.CONTACT_OVERFLOW | ErrorCode.WALL_LIST_OVERFLOW)))
+    k = 2 * cfg.max_neighbors if grow_list else cfg.max_neighbors
+    cells = (2 if grow_list else 1) * cfg.cell_capacity if cfg.method == "cell" else None
+
+    def grown(slots, seen, bit):
+        if slots is None:
+            return None
+        m = slots.shape[0]
+        return max(2 * m if err & bit else m, int(seen))
+
+    return allocate_pairs(scene, params, state, max_neighbors=k, cell_capacity=cells,
+                          active_capacity=grown(old.active_slots, old.max_active, ErrorCode.CONTACT_OVERFLOW),
+                          wall_capacity=grown(old.wall_slots, old.max_wall, ErrorCode.WALL_LIST_OVERFLOW))
+
+
+def overflowed(pstate: PairState):
+    return nb.did_overflow(pstate.nbrs)
+
+
+def _rematch(spring, old_partner, new_idx, sentinel):
+    """Springs of the old rows moved to the same partners in the new rows (else zero)."""
+    # gather, not a batched (K x K) matmul: XLA CPU runs tiny batched matmuls very slowly
+    match = (old_partner[:, None, :] == new_idx[:, :, None]) & (new_idx[:, :, None] < sentinel)   # (C, K, K)
+    where = jnp.argmax(match, axis=2)
+    found = jnp.any(match, axis=2)
+    moved = jnp.take_along_axis(spring, where[..., None], axis=1)
+    return jnp.where(found[..., None], moved, 0)
+
+
+def _bounding_overlap(idx, position, bounding_radius, alive):
+    """(C, K) bool: list entries whose partner is alive and whose bounding spheres overlap."""
+    C = idx.shape[0]
+    xj, rj, aj = pad_row(position)[idx], pad_row(bounding_radius)[idx], pad_row(alive)[idx]
+    d = xj - position[:, None, :]
+    dist2 = d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]
+    reach = bounding_radius[:, None] + rj
+    return (idx < C) & alive[:, None] & aj & (dist2 < reach * reach)
+
+
+def pair_entries(pstate: "PairState", idx, position, bounding_radius, alive):
+    """The candidate pairs the narrow phase evaluates: ``(i, j, flat, count)`` (E,) each.
+
+    With an active-pair capacity (``pstate.active_slots``), only candidates whose bounding
+    spheres overlap (the only ones that can touch) are kept, compacted to that static
+    length and padded with i = j = C, flat = C K; else all C K entries of the list.
+    ``flat = i K + k`` addresses the (C, K) spring array.
+    """
+    C, K = idx.shape
+    j_all = idx.reshape(-1)
+    if pstate.active_slots is None:
+        flat = jnp.arange(C * K, dtype=jnp.int32)
+        return flat // K, j_all, flat, jnp.zeros((), jnp.int32)
+    flat, count = compact_mask(_bounding_overlap(idx, position, bounding_radius, alive),
+                                  pstate.active_slots.shape[0])
+    live = flat < C * K
+    return jnp.where(live, flat // K, C), jnp.where(live, pad_row(j_all)[jnp.minimum(flat, C * K)], C), flat, count
+
+
+def broad_phase(cfg, params, state, geo, pstate: PairState) -> PairState:
+    """Rebuild the neighbour list if a particle moved more than skin/2 or ``alive``
+    changed; on a rebuild, move the springs to their partners' new rows and re-select the
+    particle-plane entries."""
+    C = state.capacity
+    nbrs = nb.maybe_update(pstate.nbrs, state.position, geo.radius, state.alive)
+
+    def rebuilt():
+        spring = _rematch(pstate.spring, pstate.partner, nbrs.idx, C)
+        new = dataclasses.replace(pstate, nbrs=nbrs, spring=spring, partner=nbrs.idx)
+        return _build_wall_list(params, new, state.position, geo.radius, state.alive)
+
+    return jax.lax.cond(nbrs.build_count != pstate.nbrs.build_count, rebuilt,
+                        lambda: dataclasses.replace(pstate, nbrs=nbrs))
+
+
+
+
+def wall_capacity_for(cfg, params, state, *, multiplier: float = 1.5) -> int | None:
+    """Host: a capacity for the per-step particle-plane list of ``state`` (scenes without
+    a neighbour list).
+
+    The larger of C/8 and ``multiplier`` x the entries within two bounding radii of a plane
+    (those that can reach it soon), at most C x P; None when the scene has no planes.
+    The step raises ``WALL_OVERFLOW`` when more entries are in reach; the runner then
+    doubles the capacity and re-runs the chunk.
+    """
+    if not (cfg.effects.walls and cfg.n_planes) or state.capacity == 0:
+        return None
+    radius = params.shapes.radius[state.shape_id]
+    near = int(jnp.sum(plane_reach(params.walls, state.position, radius, state.alive, radius)))   # within 2 r
+    C, P = state.capacity, cfg.n_planes
+    return int(min(C * P, max(math.ceil(C / 8), math.ceil(multiplier * near), 1)))

@@ -1,0 +1,232 @@
+"""Command line: ``python -m jaxbreak <scene> [options]`` (thin front over the API).
+
+Errors are one line on stderr and a non-zero exit code, never a traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+__all__ = ["main"]
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, exit 2 (argparse prints usage + message otherwise)
+        sys.stderr.write(f"jaxbreak: error: {message}\n")
+        raise SystemExit(2)
+
+
+def _positive_int(text):
+    v = int(text)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
+    return v
+
+
+def _add_drop(sub):
+    p = sub.add_parser("drop", help="single-particle drop test on a steel plate")
+    p.add_argument("--shape", default="sphere", help="sphere | uvsphere | FILE (mesh read by trimesh)")
+    p.add_argument("--resolution", type=int, default=18, help="UV-sphere resolution (both axes)")
+    p.add_argument("--diameter", type=float, default=0.040, help="particle diameter [m]")
+    p.add_argument("--density", type=float, default=1455.0, help="particle density [kg/m^3]")
+    p.add_argument("--velocity", type=float, default=5.0, help="impact velocity [m/s]")
+    p.add_argument("--contact", choices=["hooke", "hertz"], default="hooke")
+    p.add_argument("--restitution", type=float, default=0.43)
+    p.add_argument("--stiffness", type=float, default=1e6, help="Hooke normal stiffness [N/m]")
+    p.add_argument("--friction", type=float, default=0.839)
+    p.add_argument("--rolling-friction", type=float, default=0.0)
+    p.add_argument("--no-tension", action="store_true", help="Hooke: the dashpot may not pull")
+    p.add_argument("--dt", type=float, default=None, help="time step [s] (default: contact time / 1000)")
+    p.add_argument("--dtype", choices=["float32", "float64"], default="float32")
+    p.add_argument("--orientations", type=_positive_int, default=1, help="random orientations (one vmapped batch)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-gravity", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(func=_run_drop)
+
+
+def _run_drop(args):
+    from jaxbreak.scenes.drop import DropOptions, run_drop
+
+    if args.dtype == "float64":
+        import jax
+        jax.config.update("jax_enable_x64", True)
+    opts = DropOptions(shape=args.shape, diameter=args.diameter, density=args.density, resolution=args.resolution,
+                       velocity=args.velocity, contact=args.contact, restitution=args.restitution,
+                       stiffness=args.stiffness, friction=args.friction, rolling_friction=args.rolling_friction,
+                       tension=not args.no_tension, dt=args.dt, dtype=args.dtype, orientations=args.orientations,
+                       seed=args.seed, gravity=not args.no_gravity)
+    return run_drop(opts)
+
+
+def _print(summary, as_json):
+    if as_json:
+        from jaxbreak.io.results import jsonable
+        print(json.dumps(jsonable(summary), indent=2))
+        return
+    for k, v in summary.items():
+        if isinstance(v, float):
+            v = f"{v:.6g}"
+        print(f"{k:36s} {v}")
+
+
+def build_parser():
+    parser = _Parser(prog="python -m jaxbreak", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    _add_drop(sub)
+    for extra in _EXTRA_COMMANDS:
+        extra(sub)
+    return parser
+
+
+def _add_impact25(sub):
+    p = sub.add_parser("impact25", help="25 identical sinter particles hit a steel plate and break (paper Fig. 4)")
+    p.add_argument("--velocity", type=float, default=10.0, help="impact velocity [m/s]")
+    p.add_argument("--replicates", type=_positive_int, default=1, help="independent runs (one vmapped batch)")
+    p.add_argument("--model", default=None, help="breakage model JSON (default: the embedded illustrative example)")
+    p.add_argument("--particles", type=_positive_int, default=25)
+    p.add_argument("--resolution", type=_positive_int, default=18, help="UV-sphere resolution of the parent")
+    p.add_argument("--levels", type=_positive_int, default=1, help="breakage levels L (multiple breakage)")
+    p.add_argument("--delay", type=_positive_int, default=75, help="breakage delay [steps]")
+    p.add_argument("--stiffness", type=float, default=1e6, help="Hooke normal stiffness [N/m]")
+    p.add_argument("--dt", type=float, default=None)
+    p.add_argument("--dtype", choices=["float32", "float64"], default="float32")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--offset", type=float, default=0.0, help="explosion offset [m]")
+    p.add_argument("--capacity", type=_positive_int, default=None, help="particle slots (default: enough)")
+    p.add_argument("--out", default=None, help="write the summary JSON here (atomically)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_run_impact25)
+
+
+def _run_impact25(args):
+    from jaxbreak.scenes.impact25 import ImpactOptions, run_impact
+
+    _x64(args)
+    out = run_impact(ImpactOptions(
+        velocity=args.velocity, replicates=args.replicates, model=args.model, n_particles=args.particles,
+        resolution=args.resolution, levels=args.levels, delay=args.delay, stiffness=args.stiffness, dt=args.dt,
+        dtype=args.dtype, seed=args.seed, explosion_offset=args.offset, capacity=args.capacity))
+    if args.out:
+        from jaxbreak.io.results import write_json
+        write_json(args.out, out)
+    return out
+
+
+def _add_patterns(sub):
+    from jaxbreak.cli.patterns import add_cli_arguments
+
+    p = sub.add_parser("patterns", help="build a Voronoi breakage-pattern library (HDF5 + picture like Fig. 2)")
+    add_cli_arguments(p)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=lambda args: __import__("jaxbreak.cli.patterns", fromlist=["run_cli"]).run_cli(args))
+
+
+def _add_shatter(sub):
+    p = sub.add_parser("shatter", help="the paper's shatter test: ~160 sinter particles dropped 3.8 m onto a steel plate")
+    p.add_argument("--particles", type=_positive_int, default=160)
+    p.add_argument("--height", type=float, default=3.8, help="drop height [m] (the fall is integrated analytically)")
+    p.add_argument("--duration", type=float, default=0.01, help="simulated time after the impact [s]")
+    p.add_argument("--resolution", type=_positive_int, default=8, help="UV-sphere resolution (paper: 18)")
+    p.add_argument("--no-breakage", action="store_true")
+    p.add_argument("--no-particle-contact", action="store_true")
+    p.add_argument("--exact-polyhedra", action="store_true", help="exact SAT for polyhedron pairs (slow)")
+    p.add_argument("--levels", type=_positive_int, default=1)
+    p.add_argument("--stiffness", type=float, default=1e6)
+    p.add_argument("--dt", type=float, default=None)
+    p.add_argument("--dtype", choices=["float32", "float64"], default="float32")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--model", default=None, help="breakage model JSON")
+    p.add_argument("--out", default="shatter.h5", help="HDF5 result file")
+    p.add_argument("--png", default="shatter.png", help="snapshot coloured by particle mass")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_run_shatter)
+
+
+def _run_shatter(args):
+    from jaxbreak.scenes.shatter import ShatterOptions, run_shatter
+
+    _x64(args)
+    out = run_shatter(ShatterOptions(
+        n_particles=args.particles, height=args.height, duration=args.duration, resolution=args.resolution,
+        breakage=not args.no_breakage, particle_contact=not args.no_particle_contact, levels=args.levels,
+        stiffness=args.stiffness, dt=args.dt, dtype=args.dtype, seed=args.seed, model=args.model,
+        exact_polyhedra=args.exact_polyhedra), output=args.out, png=args.png)
+    out.pop("_result", None)
+    out.update(output=args.out, png=args.png)
+    return out
+
+
+def _add_chute(sub):
+    p = sub.add_parser("chute", help="belt conveyor discharging through a transfer chute onto a lower belt")
+    p.add_argument("--mass-flow", type=float, default=10.0, help="feed [kg/s]")
+    p.add_argument("--duration", type=float, default=1.0, help="simulated time [s]")
+    p.add_argument("--shape", choices=["sphere", "uvsphere"], default="sphere")
+    p.add_argument("--resolution", type=_positive_int, default=8)
+    p.add_argument("--stl", action="append", default=[], help="the user's own chute mesh (repeatable)")
+    p.add_argument("--dt", type=float, default=None)
+    p.add_argument("--dtype", choices=["float32", "float64"], default="float32")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="chute.h5")
+    p.add_argument("--png", default="chute.png")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_run_chute)
+
+
+def _run_chute(args):
+    from jaxbreak.scenes.chute import ChuteOptions, run_chute
+
+    _x64(args)
+    out = run_chute(ChuteOptions(mass_flow=args.mass_flow, duration=args.duration, shape=args.shape,
+                                 resolution=args.resolution, walls_stl=tuple(args.stl), dt=args.dt,
+                                 dtype=args.dtype, seed=args.seed), output=args.out, png=args.png)
+    out.pop("_result", None)
+    out.update(output=args.out, png=args.png)
+    return out
+
+
+def _add_bench(sub):
+    p = sub.add_parser("bench", help="throughput benchmark (the scene run with LIGGGHTS/Yade in benchmarks/peers)")
+    p.add_argument("--n", type=_positive_int, default=8000)
+    p.add_argument("--steps", type=_positive_int, default=1000)
+    p.add_argument("--shape", choices=["sphere", "fragment", "uvsphere"], default="sphere")
+    p.add_argument("--dtype", choices=["float32", "float64"], default="float32")
+    p.add_argument("--repeats", type=_positive_int, default=3)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_run_bench)
+
+
+def _run_bench(args):
+    from jaxbreak.scenes.bench import BenchOptions, run_bench
+
+    _x64(args)
+    return run_bench(BenchOptions(n=args.n, steps=args.steps, shape=args.shape, dtype=args.dtype, repeats=args.repeats))
+
+
+def _x64(args):
+    if getattr(args, "dtype", None) == "float64":
+        import jax
+        jax.config.update("jax_enable_x64", True)
+
+
+_EXTRA_COMMANDS = [_add_impact25, _add_patterns, _add_shatter, _add_chute, _add_bench]
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    from jaxbreak.runner import SimulationError
+
+    try:
+        summary = args.func(args)
+    except (ValueError, OSError, SimulationError) as err:
+        msg = str(err).splitlines()[0] if str(err) else type(err).__name__
+        sys.stderr.write(f"jaxbreak {args.command}: error: {msg}\n")
+        return 1
+    _print(summary, getattr(args, "json", False))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,78 @@
+"""Static-length lists under jit: pad-row gathers, exact compaction of a mask, row scatters.
+
+A jitted step cannot make arrays of data-dependent length, so every list is a fixed
+capacity plus a count: entries past the capacity are dropped *and counted*, and the caller
+sets a sticky overflow bit (see :mod:`jaxbreak.core.errors`) so the runner can grow the
+capacity and re-run.  The sentinel of a padded list is its length (an out-of-range index):
+gather from arrays with one dummy row appended (:func:`pad_row`), scatter with
+``mode="drop"``.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+__all__ = ["pad_row", "compact_mask", "scatter_rows", "inclusive_prefix_sum"]
+
+
+def pad_row(x):
+    """``x`` with one dummy row appended, so that the sentinel index (the length) is a
+    valid gather for lists padded with it."""
+    return jnp.concatenate([x, x[:1]], 0)
+
+
+_PREFIX_BLOCK = 128
+
+
+def inclusive_prefix_sum(counts, max_total: int):
+    """Inclusive prefix sum of non-negative int32 ``counts`` (n,) whose total is at most
+    ``max_total``, by blocked triangular matrix products: XLA CPU lowers ``cumsum`` to a
+    slow windowed reduction, while the products run as small GEMMs.  Exact: sums of
+    integers below 2**24 are exact in float32 (else plain ``cumsum``)."""
+    if max_total >= 2**24:
+        return jnp.cumsum(counts, dtype=jnp.int32)
+    n, b = counts.shape[0], _PREFIX_BLOCK
+    nb = -(-n // b)
+    x = jnp.pad(counts, (0, nb * b - n)).astype(jnp.float32).reshape(nb, b)
+    hi = jax.lax.Precision.HIGHEST
+    within = jnp.dot(x, jnp.triu(jnp.ones((b, b), jnp.float32)), precision=hi)    # prefix inside each block
+    before = jnp.dot(jnp.tril(jnp.ones((nb, nb), jnp.float32), -1), within[:, -1], precision=hi)
+    return (within + before[:, None]).reshape(-1)[:n].astype(jnp.int32)
+
+
+def compact_mask(mask, capacity: int):
+    """Flat (row-major) indices of the True entries of a 2-D ``mask`` (R, K), packed into
+    a static length.
+
+    Returns ``(slots, count)``: ``slots`` int32 ``(capacity,)`` holds the indices
+    ``r * K + k`` in increasing order, padded with ``R * K`` (an out-of-range sentinel: pad
+    gathered arrays with one row, scatter with ``mode="drop"``); ``count`` is the number of
+    True entries, so ``count > capacity`` means entries were dropped (the caller must raise
+    an overflow bit).  The prefix sum runs over the R row counts (XLA CPU's cumsum is slow
+    on long arrays); positions within a row are summed column by column.  Jittable and
+    vmappable; ``capacity`` is static.
+    """
+    R, K = mask.shape
+    # materialise the mask once: fused into the column sums below, it is recomputed per column
+    mask = jax.lax.optimization_barrier(mask)
+    m = mask.astype(jnp.int32)
+    if K <= 32:
+        cols = [jnp.zeros((R,), jnp.int32)]
+        for k in range(1, K):
+            cols.append(cols[-1] + m[:, k - 1])
+        within = jnp.stack(cols, 1)                               # exclusive prefix in the row
+        row_count = cols[-1] + m[:, K - 1]
+    else:
+        inclusive = jnp.cumsum(m, axis=1, dtype=jnp.int32)
+        within, row_count = inclusive - m, inclusive[:, -1]
+    row_start = inclusive_prefix_sum(row_count, R * K) - row_count
+    slot = row_start[:, None] + within
+    dest = jnp.where(mask & (slot < capacity), slot, capacity).reshape(-1)
+    slots = jnp.full((capacity,), R * K, jnp.int32).at[dest].set(
+        jnp.arange(R * K, dtype=jnp.int32), mode="drop", wrap_negative_indices=False)
+    return slots, jnp.sum(row_count, dtype=jnp.int32)
+
+
+def scatter_rows(index, values, n: int):
+    """(n, D) sums of the rows of ``values`` (E, D) by ``index`` (E,); index n is dropped."""
+    return jnp.zeros((n, values.shape[1]), values.dtype).at[index].add(values, mode="drop")

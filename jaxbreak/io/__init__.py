@@ -1,0 +1,19 @@
+"""Output: result files (HDF5, JSON) and pictures (PNG), all written atomically.
+
+``jaxbreak.io.results``: :func:`write_result`, :func:`read_result`, :func:`write_json`;
+``jaxbreak.io.plots``: :func:`snapshot_png`, :func:`plot_library`.  The names are also
+importable from ``jaxbreak.io`` itself (loaded on first use).
+"""
+from __future__ import annotations
+
+import importlib
+
+_NAMES = {"write_result": "results", "read_result": "results", "write_json": "results", "jsonable": "results",
+          "snapshot_png": "plots", "plot_library": "plots"}
+__all__ = list(_NAMES)
+
+
+def __getattr__(name):
+    if name in _NAMES:
+        return getattr(importlib.import_module(f"jaxbreak.io.{_NAMES[name]}"), name)
+    raise AttributeError(f"module 'jaxbreak.io' has no attribute {name!r}")

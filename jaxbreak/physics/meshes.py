@@ -1,0 +1,98 @@
+"""Particle - triangle-mesh wall contacts: one contact per particle and planar patch.
+
+Every step each particle's candidate triangles (closest-point distance below its radius
+plus a margin) are ranked and the nearest ``max_triangles`` are evaluated exactly
+(:func:`~jaxbreak.narrowphase.sphere_triangle`, :func:`polyhedron_triangle`).  More
+candidates than that sets the sticky ``NEIGHBOR_OVERFLOW`` bit (the runner raises): a missed
+contact is never silent.  Within a patch (coplanar triangles) the deepest triangle gives
+the contact, so a particle on the seam of two triangles of one flat wall feels one contact.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from jaxbreak.physics import narrowphase as nph
+
+__all__ = ["mesh_contacts", "MAX_TRIANGLES_PER_PARTICLE"]
+
+MAX_TRIANGLES_PER_PARTICLE = 8
+
+
+def mesh_contacts(walls, position, radius, is_sphere, rotation=None, shape_id=None, features=None,
+                  max_triangles: int = MAX_TRIANGLES_PER_PARTICLE):
+    """Contacts of C particles with the Q mesh patches.
+
+    Returns depth (C, Q), normal (C, Q, 3) (from the wall into the particle), point
+    (C, Q, 3) and an overflow flag (more candidate triangles than ``max_triangles``).
+    """
+    tri = walls.tri                                        # (T, 3, 3)
+    T, Q = tri.shape[0], walls.n_patches
+    k = min(max_triangles, T)
+    closest = jax.vmap(lambda p: jax.vmap(lambda t: nph.closest_point_triangle(p, t))(tri))(position)  # (C,T,3)
+    dist = jnp.linalg.norm(closest - position[:, None, :], axis=-1)
+    margin = 0.05 * radius[:, None]
+    cand = dist < radius[:, None] + margin
+    overflow = jnp.any(jnp.sum(cand, axis=1) > k)
+    _, idx = jax.lax.top_k(-dist, k)                       # (C, k) nearest triangles
+    chosen = jnp.take_along_axis(cand, idx, axis=1)
+    tris = tri[idx]                                        # (C, k, 3, 3)
+    d_s, n_s, p_s = jax.vmap(jax.vmap(nph.sphere_triangle, (None, None, 0)))(position, radius, tris)
+    if features is not None:
+        feats = {key: v[shape_id] for key, v in features.items()}
+        world = jax.vmap(nph.transform_features)(feats, rotation, position)
+        d_p, n_p, p_p = jax.vmap(lambda f, ts: jax.vmap(lambda t: nph.polyhedron_triangle(
+            f, t, contact_point="vertices"))(ts))(world, tris)
+        sph = is_sphere[:, None]
+        d_s = jnp.where(sph, d_s, d_p)
+        n_s = jnp.where(sph[..., None], n_s, n_p)
+        p_s = jnp.where(sph[..., None], p_s, p_p)
+    d_s = jnp.where(chosen, d_s, -jnp.ones_like(d_s))
+    owner = walls.tri_owner[idx]                           # (C, k)
+    in_patch = owner[..., None] == jnp.arange(Q, dtype=owner.dtype)[None, None, :]           # (C, k, Q)
+    scored = jnp.where(in_patch, d_s[..., None], -jnp.inf)
+    best = jnp.argmax(scored, axis=1)                      # (C, Q)
+    depth = jnp.take_along_axis(d_s, best, axis=1)
+    has = jnp.any(in_patch & chosen[..., None], axis=1)
+    depth = jnp.where(has, depth, -jnp.ones_like(depth))
+    normal = jnp.take_along_axis(n_s, best[..., None], axis=1)
+    point = jnp.take_along_axis(p_s, best[..., None], axis=1)
+    if features is not None:
+        depth, normal, point = _planar_patch_contact(walls, world["vertices"], tris, owner, chosen, is_sphere,
+                                                     depth, normal, point)
+    return depth, normal, point, overflow
+
+
+def _planar_patch_contact(walls, verts, tris, owner, chosen, is_sphere, depth, normal, point):
+    """Polyhedra on a planar patch: the plane contact of the vertices that project inside
+    the patch (identical to an analytic plane wall, seams of the patch included); where
+    no penetrating vertex projects inside (edge-on contacts at the patch boundary) the
+    exact triangle SAT contact is kept."""
+    Q = walls.n_patches
+    n_q = walls.patch_normal                                          # (Q, 3)
+    p0 = walls.tri[jnp.argmax(walls.tri_owner[:, None] == jnp.arange(Q, dtype=walls.tri_owner.dtype)[None], 0), 0]
+    off = jnp.sum(n_q * p0, -1)                                       # (Q,)
+    pen = off[None, :, None] - jnp.einsum("cvk,qk->cqv", verts, n_q)  # (C, Q, V)
+    # barycentric inside-test of each vertex's projection on each selected triangle
+    a, b, c = tris[:, :, 0], tris[:, :, 1], tris[:, :, 2]             # (C, k, 3)
+    nrm = jnp.cross(b - a, c - a)
+    area2 = jnp.sum(nrm * nrm, -1)
+    x = verts[:, None, :, :]                                          # (C, 1, V, 3)
+
+    def side(p, q):
+        return jnp.einsum("ckvi,cki->ckv", jnp.cross(q[:, :, None] - p[:, :, None], x - p[:, :, None]), nrm)
+
+    inside_tri = (side(a, b) >= 0) & (side(b, c) >= 0) & (side(c, a) >= 0) & (area2 > 0)[..., None]
+    inside_tri = inside_tri & chosen[..., None]
+    in_q = owner[..., None] == jnp.arange(Q, dtype=owner.dtype)[None, None, :]        # (C, k, Q)
+    inside = jnp.einsum("ckv,ckq->cqv", inside_tri.astype(verts.dtype), in_q.astype(verts.dtype)) > 0
+    w = jnp.where(inside, jnp.maximum(pen, 0), 0)
+    wsum = jnp.sum(w, -1)
+    use = (wsum > 0) & ~is_sphere[:, None]
+    proj = verts[:, None] + pen[..., None] * n_q[None, :, None, :]
+    plane_point = jnp.einsum("cqv,cqvk->cqk", w, proj) / jnp.where(use, wsum, 1)[..., None]
+    plane_depth = jnp.max(jnp.where(inside, pen, -jnp.inf), -1)
+    depth = jnp.where(use, plane_depth, depth)
+    normal = jnp.where(use[..., None], jnp.broadcast_to(n_q[None], normal.shape), normal)
+    point = jnp.where(use[..., None], plane_point, point)
+    return depth, normal, point

@@ -1,0 +1,59 @@
+"""The step, composed at trace time from the scene's effects: one named stage per line.
+
+One step (leapfrog / symplectic Euler, as LIGGGHTS' velocity Verlet with one force call):
+
+1. geometry of the particles at x_n (rotations, world vertices)
+2. broad phase: rebuild the contact lists if a particle moved more than skin/2 (if declared)
+3. contact forces and torques at (x_n, v_{n-1/2}): walls, then particle pairs
+4. gravity
+5. kick and drift: v_{n+1/2} = v_{n-1/2} + F/m Δt, L += τ Δt, x_{n+1} = x_n + v Δt, rotation
+6. breakage (if declared, paper §5)
+7. checks (sticky error bits)
+
+Each stage is switched on or off at trace time by :class:`~jaxbreak.world.scene.Effects`
+(static), so a scene pays only for what it declares.  Contact stages share one signature,
+``stage(cfg, params, state, geo, pairs, forces) -> (forces, state, pairs)``.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import jax.numpy as jnp
+
+from jaxbreak.breakage.stage import breakage_stage
+from jaxbreak.broadphase.contact_lists import broad_phase
+from jaxbreak.step.checks import check_stage
+from jaxbreak.step.forces import Forces, particle_geometry
+from jaxbreak.step.integrate import gravity_stage, integrate_stage
+from jaxbreak.step.pairs import pair_stage
+from jaxbreak.step.walls import wall_stage
+
+__all__ = ["make_step"]
+
+
+def make_step(cfg) -> Callable:
+    """``step(params, state, pairs) -> (state, pairs, n_contacts)`` containing only the
+    stages of ``cfg.effects`` (``cfg`` a :class:`~jaxbreak.world.scene.StepConfig`;
+    ``pairs`` the :class:`~jaxbreak.broadphase.contact_lists.PairState`, None without
+    particle contacts)."""
+    e = cfg.effects
+
+    def step(params, state, pairs=None):
+        geo = particle_geometry(cfg, params, state)
+        forces = Forces.zeros(state)
+        if e.particle_contact:
+            pairs = broad_phase(cfg, params, state, geo, pairs)
+        if e.walls and cfg.n_walls:
+            forces, state, pairs = wall_stage(cfg, params, state, geo, pairs, forces)
+        if e.particle_contact:
+            forces, state, pairs = pair_stage(cfg, params, state, geo, pairs, forces)
+        if e.gravity:
+            forces = gravity_stage(cfg, params, state, forces)
+        state = integrate_stage(cfg, state, forces)
+        if e.breakage:
+            state = breakage_stage(cfg, params, state)
+        state = check_stage(cfg, state)
+        state = state.replace(step=state.step + 1, time=state.time + jnp.asarray(cfg.dt, state.dtype))
+        return state, pairs, forces.n_contacts
+
+    return step

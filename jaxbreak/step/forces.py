@@ -1,0 +1,49 @@
+"""What the contact stages hand to integration: per-particle sums, and the step's geometry."""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from jaxbreak.core import quaternion as quat
+from jaxbreak.physics.planes import world_vertices
+
+__all__ = ["Forces", "ParticleGeometry", "particle_geometry"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Forces:
+    """Per-particle sums over the step's contacts (C slots)."""
+
+    force: jax.Array        # (C, 3) [N]
+    torque: jax.Array       # (C, 3) [N m], world frame
+    cf: jax.Array           # (C,) compressive force CF = sum of normal-force magnitudes [N]
+    n_contacts: jax.Array   # (C,) int32 touching contacts
+
+    @classmethod
+    def zeros(cls, state) -> "Forces":
+        z = jnp.zeros_like(state.position)
+        return cls(z, z, jnp.zeros_like(state.mass), jnp.zeros(state.capacity, jnp.int32))
+
+    def add(self, force, torque, cf, n_contacts) -> "Forces":
+        return Forces(self.force + force, self.torque + torque, self.cf + cf, self.n_contacts + n_contacts)
+
+
+@dataclasses.dataclass(frozen=True)
+class ParticleGeometry:
+    """Per-step particle geometry shared by the contact stages."""
+
+    rotation: jax.Array | None  # (C, 3, 3) body -> world; None when the scene has no polyhedra
+    radius: jax.Array           # (C,) sphere or circumscribed radius [m]
+    is_sphere: jax.Array        # (C,) bool
+    vertices: jax.Array | None  # (C, V, 3) world [m]; None when the scene has no polyhedra
+
+
+def particle_geometry(cfg, params, state) -> ParticleGeometry:
+    shapes = params.shapes
+    rot = verts = None
+    if cfg.has_polyhedra:
+        rot = quat.to_matrix(state.orientation)
+        verts = world_vertices(state.position, rot, shapes.vertices[state.shape_id])
+    return ParticleGeometry(rot, shapes.radius[state.shape_id], shapes.is_sphere[state.shape_id], verts)

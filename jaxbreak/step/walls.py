@@ -1,0 +1,86 @@
+"""The wall stage: plane/rectangle walls on a list of (particle, plane) entries, and
+triangle-mesh patches (dense over particles x patches)."""
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from jaxbreak.core.compaction import pad_row
+from jaxbreak.core.errors import ErrorCode
+from jaxbreak.physics.meshes import mesh_contacts
+from jaxbreak.physics.planes import plane_contacts, plane_entries
+from jaxbreak.physics.response import Body, accumulate, respond
+from jaxbreak.step.forces import Forces
+
+__all__ = ["wall_stage", "plane_stage", "mesh_stage"]
+
+
+def plane_stage(cfg, params, state, geo, wall_list=None):
+    """Planes on ``wall_list`` (flat entries selected at the last neighbour-list build, see
+    :func:`jaxbreak.broadphase.contact_lists.broad_phase`), else on the entries whose
+    bounding sphere reaches a plane now (``cfg.wall_capacity``), else on all C x P.
+
+    Returns ``((force, torque, cf, n_contacts), springs (C, P, 3), errors)``.
+    """
+    walls = params.walls
+    C, P = state.capacity, cfg.n_planes
+    errors = state.errors
+    if wall_list is not None:
+        flat = wall_list
+        part, plane = jnp.where(flat < C * P, flat // P, C), flat % P
+    else:
+        part, plane, flat, count = plane_entries(walls, state.position, geo.radius, state.alive, cfg.wall_capacity)
+        if cfg.wall_capacity is not None:
+            errors = errors | jnp.where(count > cfg.wall_capacity, ErrorCode.WALL_OVERFLOW, 0).astype(jnp.int32)
+    take = lambda x: pad_row(x)[part]
+    pos = take(state.position)
+    verts = None if geo.vertices is None else take(geo.vertices)
+    radius = take(geo.radius)
+    depth, normal, point = plane_contacts(walls, plane, pos, radius, take(geo.is_sphere), verts)
+    depth = jnp.where(take(state.alive), depth, -1)
+    spring = pad_row(state.wall_spring[:, :P].reshape(C * P, 3))[flat]
+    r = respond(cfg.law, params.pairs, walls.plane_material[plane], take(state.material_id), depth, normal, point,
+                Body(None, walls.plane_velocity[plane], None),
+                Body(pos, take(state.velocity), take(state.angular_velocity)),
+                take(state.mass), radius, spring, cfg.dt)
+    out = accumulate(part, r.force, r.torque_b, r.normal_force, r.touching, C)
+    # entries not evaluated cannot touch: their springs are dropped (zero)
+    springs = jnp.zeros((C * P, 3), r.spring.dtype).at[flat].set(r.spring, mode="drop").reshape(C, P, 3)
+    return out, springs, errors
+
+
+def mesh_stage(cfg, params, state, geo):
+    """Triangle-mesh patches (dense over C x Q; at most a few candidate triangles each).
+
+    Returns ``((force, torque, cf, n_contacts), springs (C, Q, 3), errors)``.
+    """
+    walls, P = params.walls, cfg.n_planes
+    depth, normal, point, mesh_overflow = mesh_contacts(
+        walls, state.position, geo.radius, geo.is_sphere, geo.rotation, state.shape_id,
+        params.shapes.features if cfg.has_polyhedra else None)
+    errors = state.errors | jnp.where(mesh_overflow, ErrorCode.MESH_OVERFLOW, 0).astype(jnp.int32)
+    depth = jnp.where(state.alive[:, None], depth, -1)
+    m_eff = jnp.broadcast_to(state.mass[:, None], depth.shape)
+    r_eff = jnp.broadcast_to(geo.radius[:, None], depth.shape)
+    r = respond(cfg.law, params.pairs, walls.patch_material[None, :], state.material_id[:, None], depth, normal,
+                point, Body(None, walls.patch_velocity[None], None),
+                Body(state.position[:, None, :], state.velocity[:, None, :], state.angular_velocity[:, None, :]),
+                m_eff, r_eff, state.wall_spring[:, P:], cfg.dt)
+    out = (jnp.sum(r.force, axis=1), jnp.sum(r.torque_b, axis=1), jnp.sum(jnp.maximum(r.normal_force, 0), axis=1),
+           jnp.sum(r.touching, axis=1, dtype=jnp.int32))
+    return out, r.spring, errors
+
+
+def wall_stage(cfg, params, state, geo, pairs, forces: Forces):
+    """Forces from every wall kind the scene has: returns ``(forces, state, pairs)`` with
+    the wall springs and error bits updated in ``state``."""
+    springs = []
+    if cfg.n_planes:
+        wall_list = pairs.wall_slots if pairs is not None else None
+        out, s, errors = plane_stage(cfg, params, state, geo, wall_list)
+        forces, state = forces.add(*out), state.replace(errors=errors)
+        springs.append(s)
+    if cfg.n_patches:
+        out, s, errors = mesh_stage(cfg, params, state, geo)
+        forces, state = forces.add(*out), state.replace(errors=errors)
+        springs.append(s)
+    return forces, state.replace(wall_spring=jnp.concatenate(springs, 1)), pairs

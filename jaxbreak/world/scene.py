@@ -1,0 +1,219 @@
+"""A scene: shapes + materials + walls + the effects it needs, split into a static part (the
+trace-time configuration, hashable) and traced parameters (arrays, differentiable).
+
+Only the effects a scene declares are traced into its step (see :class:`Effects`), like
+MuJoCo MJX's disable flags: a single-particle drop has no particle-particle machinery.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+
+from jaxbreak.world import materials as mat
+from jaxbreak.physics.laws import ContactLaw, PairLimits, get_law
+from jaxbreak.world.shapes import ShapeTable, ShapeTemplate, build_shape_table
+from jaxbreak.world.walls import Wall, WallTable, build_wall_table
+
+__all__ = ["Effects", "StepConfig", "SceneParams", "Scene"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Effects:
+    """Which physics the step contains (static: each False removes a stage at trace time)."""
+
+    gravity: bool = True
+    walls: bool = True
+    particle_contact: bool = False
+    friction: bool = True
+    rolling_friction: bool = False
+    rotation: bool = True
+    breakage: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class StepConfig:
+    """Everything the step needs at trace time (hashable, so it can be a jit static arg)."""
+
+    effects: Effects
+    law: ContactLaw
+    dt: float
+    has_spheres: bool
+    has_polyhedra: bool
+    n_planes: int
+    n_patches: int
+    domain_lower: tuple | None = None
+    domain_upper: tuple | None = None
+    breakage: object | None = None      # jaxbreak.breakage.BreakageConfig (static part)
+    exact_polyhedra: bool = True        # polyhedron pairs: exact SAT (True) or face-normal SAT
+    wall_capacity: int | None = None    # compacted particle-plane entries (None: all C x P)
+
+    @property
+    def n_walls(self) -> int:
+        return self.n_planes + self.n_patches
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class SceneParams:
+    """Traced parameters of a scene."""
+
+    shapes: ShapeTable
+    pairs: mat.PairTable
+    walls: WallTable | None
+    gravity: jax.Array
+    breakage: object | None = None
+
+
+@dataclasses.dataclass
+class Scene:
+    """A complete scene description (host side).
+
+    Attributes:
+      shapes: shape templates (ids index this list; a breakage library appends fragments).
+      materials: materials (ids index this list).
+      interactions: parameters per material-name pair.
+      walls: list of :class:`~jaxbreak.walls.Wall`.
+      effects: :class:`Effects`.
+      law: "hooke" or "hertz";  tension: Hooke dashpot may pull (see materials).
+      stiffness: default Hooke k_n [N/m] for interactions without their own.
+      dt: time step [s];  gravity: (3,) [m/s^2].
+      domain: optional (lower, upper) box; a particle leaving it is an error (ESCAPED).
+      allow_large_dt: skip the critical-time-step refusal.
+      exact_polyhedra: polyhedron pairs use the exact separating-axis depth with the
+        intersection-centroid point (True) or the ~100x cheaper face-normal SAT (False; exact
+        for vertex-face and face-face contacts, slightly deeper for edge-edge ones).
+    """
+
+    shapes: Sequence[ShapeTemplate]
+    materials: Sequence[mat.Material]
+    interactions: Mapping[tuple[str, str], mat.Interaction]
+    walls: Sequence[Wall] = ()
+    effects: Effects = Effects()
+    law: str = "hooke"
+    tension: bool = True
+    stiffness: float | None = None
+    dt: float = 5e-6
+    gravity: tuple = (0.0, 0.0, -9.81)
+    domain: tuple | None = None
+    allow_large_dt: bool = False
+    dtype: str = "float32"
+    class_names: Sequence[str] = ()
+    breakage: object | None = None      # jaxbreak.breakage.BreakageSetup
+    neighbor_skin: float | None = None
+    exact_polyhedra: bool = True
+
+    def __post_init__(self):
+        if not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"dt must be a positive number of seconds, got {self.dt!r}")
+        if self.dtype not in ("float32", "float64"):
+            raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
+        if self.dtype == "float64" and not jax.config.jax_enable_x64:
+            # library code never flips global JAX configuration: the application decides
+            raise ValueError("dtype='float64' needs 64-bit JAX: call jax.config.update('jax_enable_x64', True) "
+                             "(or set JAX_ENABLE_X64=1) before building the scene")
+        for w in self.walls:
+            if not (0 <= w.material < len(self.materials)):
+                raise ValueError(f"wall {w.name!r} has material id {w.material}, expected 0..{len(self.materials) - 1}")
+        if self.effects.breakage and self.breakage is None:
+            raise ValueError("effects.breakage is set but the scene has no breakage setup")
+        self.pairs = mat.build_pair_table(self.materials, self.interactions, law=self.law, tension=self.tension,
+                                          stiffness=self.stiffness, dtype=self.dtype)
+        self._check_time_step()
+
+    # ------------------------------------------------------------------ validation
+    def _used_pairs(self):
+        """(particle material, other material, min effective mass, min radius) per used pair."""
+        shapes = self.all_shapes
+        vmin = min(s.volume for s in shapes)
+        rmin = min(s.radius for s in shapes)
+        wall_mats = sorted({w.material for w in self.walls}) if self.effects.walls else []
+        used = []
+        for pm in self.particle_materials:
+            m = self.materials[pm].density * vmin
+            for wm in wall_mats:
+                used.append((pm, wm, m, rmin))
+            if self.effects.particle_contact:
+                for pm2 in self.particle_materials:
+                    m2 = self.materials[pm2].density * vmin
+                    used.append((pm, pm2, m * m2 / (m + m2), rmin))
+        return used
+
+    @property
+    def particle_materials(self):
+        wall_mats = {w.material for w in self.walls}
+        return [i for i in range(len(self.materials)) if i not in wall_mats] or [0]
+
+    @property
+    def all_shapes(self) -> list:
+        return list(self.shapes)
+
+    def critical_time_step(self) -> float:
+        """Smallest allowed step over the pairs the scene can produce [s]: each pair's
+        critical step (its law's rule) times the law's ``dt_fraction``."""
+        spec = get_law(self.law)
+        best = math.inf
+        for a, b, m_eff, rmin in self._used_pairs():
+            ia, ib = self.materials[a], self.materials[b]
+            if not mat.pair_defined(self.materials, self.interactions, a, b):
+                raise ValueError(f"no interaction parameters for materials {ia.name!r}-{ib.name!r}")
+            soft = min((ia, ib), key=lambda x: x.shear_modulus / x.density)
+            limits = PairLimits(stiffness=float(self.pairs.stiffness[a, b]),
+                                restitution=float(self.pairs.restitution[a, b]), mass=m_eff, radius=rmin,
+                                density=soft.density, shear_modulus=soft.shear_modulus,
+                                poisson_ratio=soft.poisson_ratio)
+            best = min(best, spec.dt_fraction * spec.critical_time_step(limits))
+        return best
+
+    def _check_time_step(self):
+        limit = self.critical_time_step()
+        if self.dt > limit and not self.allow_large_dt:
+            spec = get_law(self.law)
+            raise ValueError(
+                f"dt = {self.dt:.3g} s is above {spec.dt_fraction} x the {spec.dt_rule} ({limit:.3g} s allowed) for "
+                f"the stiffest/lightest contact; lower dt or pass allow_large_dt=True")
+
+    # ------------------------------------------------------------------ device side
+    def step_config(self) -> StepConfig:
+        shapes = self.all_shapes
+        lo, hi = (None, None) if self.domain is None else (tuple(map(float, self.domain[0])),
+                                                            tuple(map(float, self.domain[1])))
+        e = self.effects
+        return StepConfig(
+            effects=e,
+            law=ContactLaw(self.law, self.tension, friction=e.friction, rolling=e.rolling_friction),
+            dt=float(self.dt),
+            has_spheres=any(s.is_sphere for s in shapes),
+            has_polyhedra=any(not s.is_sphere for s in shapes),
+            n_planes=sum(w.kind == "plane" for w in self.walls) if e.walls else 0,
+            n_patches=sum(w.kind == "mesh" for w in self.walls) if e.walls else 0,
+            domain_lower=lo, domain_upper=hi,
+            breakage=self.breakage.config if (e.breakage and self.breakage is not None) else None,
+            exact_polyhedra=self.exact_polyhedra,
+        )
+
+    def params(self) -> SceneParams:
+        shapes = build_shape_table(self.all_shapes, dtype=self.dtype, class_names=self.class_names)
+        has_mesh = self.effects.walls and any(w.kind == "mesh" for w in self.walls)
+        if (self.effects.particle_contact or has_mesh) and any(not s.is_sphere for s in self.all_shapes):
+            from jaxbreak.physics.features import attach_features
+            shapes = attach_features(shapes, self.all_shapes, dtype=self.dtype)
+        walls = build_wall_table(self.walls, dtype=self.dtype) if (self.effects.walls and self.walls) else None
+        brk = self.breakage.tables(self.dtype) if (self.effects.breakage and self.breakage is not None) else None
+        return SceneParams(shapes=shapes, pairs=self.pairs, walls=walls,
+                           gravity=jnp.asarray(self.gravity, self.dtype), breakage=brk)
+
+    def make_state(self, *, capacity, position, shape_id=0, material_id=None, seed=0, **kwargs):
+        """A :class:`~jaxbreak.state.ParticleState` for this scene (see :func:`make_state`)."""
+        from jaxbreak.world.state import make_state
+
+        if material_id is None:
+            material_id = self.particle_materials[0]
+        return make_state(capacity=capacity, shapes=self.all_shapes,
+                          densities=[m.density for m in self.materials], position=position,
+                          shape_id=shape_id, material_id=material_id,
+                          n_walls=len(self.walls) if self.effects.walls else 0,
+                          seed=seed, dtype=self.dtype, **kwargs)

@@ -1,0 +1,97 @@
+"""Drop test against analytic contact mechanics (issue: core engine)."""
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxbreak.physics import laws
+from jaxbreak.world import materials as mat
+from jaxbreak.scenes.drop import DropOptions, analytic_hertz_peak, analytic_hooke, run_drop
+
+
+def hooke(e, **kw):
+    kw.setdefault("dtype", "float64")
+    return DropOptions(restitution=e, friction=0.0, gravity=False, **kw)
+
+
+@pytest.mark.parametrize("e", [0.3, 0.43, 0.75, 0.9])
+def test_hooke_sphere_matches_damped_oscillator(e):
+    opts = hooke(e)
+    out = run_drop(opts)
+    ref = analytic_hooke(stiffness=opts.stiffness, mass=out["mass_kg"], restitution=e, velocity=opts.velocity)
+    assert out["complete"]
+    assert out["restitution"] == pytest.approx(e, rel=0.01)
+    assert out["max_compressive_force_N"] == pytest.approx(ref["max_compressive_force_N"], rel=0.01)
+    assert out["contact_time_s"] == pytest.approx(ref["contact_time_s"], rel=0.01)
+
+
+def test_peak_factor_against_ode():
+    """g(ζ) of the closed form vs brute-force integration of m x'' = -k x - c x'."""
+    from scipy.integrate import solve_ivp
+
+    for zeta in (0.05, 0.26, 0.45, 0.7):
+        t = np.linspace(0, 4, 40001)
+        sol = solve_ivp(lambda _, y: [y[1], -y[0] - 2 * zeta * y[1]], (0, 4), [0, 1], t_eval=t, rtol=1e-11, atol=1e-12)
+        force = sol.y[0] + 2 * zeta * sol.y[1]
+        assert laws.hooke_peak_force_factor(zeta) == pytest.approx(force[sol.y[0] >= 0].max(), rel=1e-6)
+
+
+def test_max_cf_linear_in_velocity_and_sqrt_mass():
+    """Eq. 2: maxCF = a v with a ∝ m^0.5 for a constant Hooke stiffness."""
+    f = {v: run_drop(hooke(0.43, velocity=v))["max_compressive_force_N"] for v in (2.0, 8.0)}
+    assert f[8.0] / f[2.0] == pytest.approx(4.0, rel=2e-3)
+    big = run_drop(hooke(0.43, velocity=2.0, diameter=0.080))
+    assert big["max_compressive_force_N"] / f[2.0] == pytest.approx(math.sqrt(8.0), rel=2e-3)
+
+
+def test_hertz_peak_force_and_restitution():
+    elastic = run_drop(hooke(1.0, contact="hertz"))
+    ref = analytic_hertz_peak(mass=elastic["mass_kg"], velocity=5.0, radius=0.02,
+                              youngs_eff=elastic["effective_youngs_modulus_Pa"])
+    assert elastic["max_compressive_force_N"] == pytest.approx(ref, rel=0.02)
+    assert elastic["restitution"] == pytest.approx(1.0, rel=0.02)
+    for e in (0.43, 0.75):
+        assert run_drop(hooke(e, contact="hertz"))["restitution"] == pytest.approx(e, rel=0.02)
+
+
+def test_no_tension_hooke_keeps_restitution_and_never_pulls():
+    """Documented choice: with tension=False the force is clamped at 0 and ζ re-solved."""
+    opts = hooke(0.3, tension=False)
+    out, rec = run_drop(opts, return_records=True)
+    assert out["restitution"] == pytest.approx(0.3, rel=0.01)
+    assert rec["cf"].min() >= 0
+    # with tension the textbook ζ gives e; without it the same ζ would give a larger e
+    assert laws.hooke_no_tension_damping_ratio(0.3) > float(laws.damping_ratio_from_restitution(0.3))
+
+
+def test_cli_drop_json_reports_contact_parameters():
+    import json
+    import subprocess
+    import sys
+
+    res = subprocess.run([sys.executable, "-m", "jaxbreak", "drop", "--velocity", "3", "--json"],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout)
+    for key in ("max_compressive_force_N", "restitution", "contact_time_s", "specific_energy_J_per_kg",
+                "normal_stiffness_N_per_m", "damping_ratio"):
+        assert key in out
+    assert out["specific_energy_J_per_kg"] == pytest.approx(4.5)
+
+
+@pytest.mark.parametrize("args, word", [
+    (["--restitution", "0"], "restitution"), (["--restitution", "1.5"], "restitution"),
+    (["--density", "-3"], "density"), (["--friction", "-0.1"], "friction"),
+    (["--dt", "1e-3"], "dt"), (["--shape", "/nonexistent.stl"], "mesh"),
+])
+def test_cli_bad_input_one_line_no_traceback(args, word):
+    import subprocess
+    import sys
+
+    res = subprocess.run([sys.executable, "-m", "jaxbreak", "drop", *args], capture_output=True, text=True,
+                         timeout=120)
+    assert res.returncode != 0
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and word in lines[0] and "Traceback" not in res.stderr
