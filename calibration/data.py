@@ -36,6 +36,7 @@ import numpy as np
 
 from jaxbreak.breakage.model import data_path
 from jaxbreak.core.size_classes import check_size_classes, size_class_bounds
+from jaxbreak.core.validation import positive_number
 
 __all__ = [
     "ENERGY_COLUMN",
@@ -155,17 +156,6 @@ class ImpactData:
 # --------------------------------------------------------------------------------------
 # parsing helpers
 # --------------------------------------------------------------------------------------
-def positive_number(value, name: str) -> float:
-    """``value`` as a finite float > 0, else a ValueError naming ``name``."""
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a positive number; got {value!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise ValueError(f"{name} must be a positive finite number; got {value!r}")
-    return v
-
-
 def _read_rows(path) -> tuple[list[tuple[int, list[str]]], str, str]:
     """Read a CSV file: ``([(line_number, fields), ...], source_name, sha256)``."""
     source = os.fspath(path)

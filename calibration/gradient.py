@@ -67,7 +67,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .data import positive_number as _positive_float
+from jaxbreak.core.validation import positive_int as _positive_int
+from jaxbreak.core.validation import positive_number as _positive_float
 
 __all__ = [
     "MIN_RESOLVED_RESTITUTION",
@@ -111,12 +112,6 @@ def _host(x, name: str) -> np.ndarray | None:
 def _check_finite(a: np.ndarray | None, name: str) -> None:
     if a is not None and not np.all(np.isfinite(a)):
         raise ValueError(f"{name} must be finite (no NaN/inf)")
-
-
-def _positive_int(value, name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value <= 0:
-        raise ValueError(f"{name} must be a positive integer; got {value!r}")
-    return int(value)
 
 
 def _learning_rate(lr, name: str = "learning_rate"):

@@ -41,7 +41,7 @@ import os
 
 import numpy as np
 
-from .data import positive_number as _positive
+from jaxbreak.core.validation import positive_number as _positive
 
 __all__ = [
     "SIMULATION_DEFAULTS",

@@ -22,6 +22,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxbreak.core.validation import positive_number as _positive
+
 __all__ = [
     "ShapeTemplate",
     "ShapeTable",
@@ -82,13 +84,6 @@ class ShapeTemplate:
         if self.is_sphere:
             return trimesh.creation.icosphere(subdivisions=2, radius=self.radius)
         return trimesh.Trimesh(self.vertices, self.faces, process=False)
-
-
-def _positive(value, name: str) -> float:
-    value = float(value)
-    if not np.isfinite(value) or value <= 0.0:
-        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
-    return value
 
 
 def sphere(diameter: float, *, name: str = "sphere", size_class: str | None = None,
