@@ -25,7 +25,7 @@ from jaxbreak import _compat
 
 _compat.install()
 
-__version__ = "0.1.0"
+from jaxbreak.core.version import VERSION as __version__  # noqa: E402
 
 _FACADE = {
     "Scene": "jaxbreak.world.scene", "Effects": "jaxbreak.world.scene", "StepConfig": "jaxbreak.world.scene",

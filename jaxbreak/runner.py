@@ -13,21 +13,23 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import time
 from typing import Callable
 
 import jax
 import numpy as np
 
-from jaxbreak.broadphase.contact_lists import allocate_pairs, overflowed, reallocate_pairs, wall_capacity_for
+from jaxbreak.broadphase.contact_lists import (allocate_pairs, overflowed, reallocate_pairs, resize_pairs,
+                                              wall_capacity_for)
 from jaxbreak.core.errors import NONFINITE, ErrorCode, describe_errors
 from jaxbreak.core.validation import resolve_capacity
 from jaxbreak.io.results import write_result
 from jaxbreak.observables import default_record
 from jaxbreak.step import make_step
 from jaxbreak.world.scene import Scene, SceneParams, StepConfig
-from jaxbreak.world.state import ParticleState
+from jaxbreak.world.state import ParticleState, capacity_bucket, live_extent, resize_state
 
-__all__ = ["simulate", "run_steps", "SimulationResult", "SimulationError"]
+__all__ = ["simulate", "run_steps", "SimulationResult", "SimulationError", "MAX_CAPACITY"]
 
 
 class SimulationError(RuntimeError):
@@ -38,6 +40,9 @@ class SimulationError(RuntimeError):
 class SimulationResult:
     """Final state, per-step records (numpy, stacked over steps) and sampled frames.
 
+    ``timings``: wall seconds spent compiling chunks (``compile_s``), running them
+    (``run_s``, re-runs after a re-allocation included) and on the host between them
+    (``host_s``: checks, re-allocation, frames).
     ``config`` is the step configuration the run ended with (capacities grown by
     re-allocation included) and ``pairs`` the final pair state: pass both to
     :func:`run_steps` to continue without re-sizing.
@@ -50,6 +55,7 @@ class SimulationResult:
     pairs: object = None
     reallocations: int = 0
     config: StepConfig | None = None
+    timings: dict = dataclasses.field(default_factory=dict)
 
     @property
     def nbrs(self):
@@ -58,7 +64,7 @@ class SimulationResult:
 
 
 @functools.lru_cache(maxsize=64)
-def _compiled_chunk(cfg: StepConfig, n: int, record: Callable):
+def _compiled_chunk(cfg: StepConfig, n: int, record: Callable, batched: bool = False):
     step = make_step(cfg)
 
     def body(carry, _):
@@ -70,6 +76,8 @@ def _compiled_chunk(cfg: StepConfig, n: int, record: Callable):
         (params, state, pairs), rec = jax.lax.scan(body, (params, state, pairs), None, length=n)
         return state, pairs, rec
 
+    if batched:   # replicates: one vmapped scan, parameters shared (no particle contacts)
+        return jax.jit(jax.vmap(chunk, in_axes=(None, 0, None)))
     return jax.jit(chunk)
 
 
@@ -84,12 +92,79 @@ def run_steps(cfg: StepConfig, params: SceneParams, state: ParticleState, n_step
     return _compiled_chunk(cfg, int(n_steps), record)(params, state, pairs)
 
 
+_EXECUTABLES: dict = {}
+
+
+def _executable(cfg, n, record, batched, args, timings):
+    """The compiled chunk for these static settings and argument shapes (compiled ahead of
+    time, so that compile and run times are told apart)."""
+    leaves, tree = jax.tree_util.tree_flatten(args)
+    key = (cfg, n, record, batched, tree, tuple((x.shape, str(x.dtype)) for x in leaves))
+    exe = _EXECUTABLES.get(key)
+    if exe is None:
+        t0 = time.perf_counter()
+        exe = _compiled_chunk(cfg, n, record, batched).lower(*args).compile()
+        timings["compile_s"] = timings.get("compile_s", 0.0) + time.perf_counter() - t0
+        if len(_EXECUTABLES) > 256:
+            _EXECUTABLES.clear()
+        _EXECUTABLES[key] = exe
+    return exe
+
+
+#: Default limit of the number of slots a growing breakage scene may reach.
+MAX_CAPACITY = 1 << 22
+
+
+def _bits(x) -> int:
+    return int(np.bitwise_or.reduce(np.asarray(x, np.int64).reshape(-1))) if np.size(x) else 0
+
+
+def _bytes_per_slot(state, pairs) -> float:
+    leaves = jax.tree_util.tree_leaves(state) + ([] if pairs is None else jax.tree_util.tree_leaves(pairs))
+    return sum(x.nbytes for x in leaves) / max(state.capacity, 1)
+
+
+class _Capacity:
+    """The slot window of a breakage run: compute on the first ``window`` slots, grow the
+    window by size buckets when breakage runs out of free slots (never past ``limit``)."""
+
+    def __init__(self, scene, state, option, initial, max_capacity):
+        self.growing = bool(scene.effects.breakage) and option is not None
+        self.fixed = isinstance(option, int) and not isinstance(option, bool)
+        if option is not None and not self.fixed and option != "auto":
+            raise ValueError(f"capacity must be 'auto', None or a positive integer, got {option!r}")
+        if self.fixed and option < 1:
+            raise ValueError(f"capacity must be 'auto', None or a positive integer, got {option!r}")
+        extent = live_extent(state)
+        if self.fixed and option < extent:
+            raise ValueError(f"capacity ({option}) is below the particles in the state (highest alive slot "
+                             f"{extent - 1})")
+        self.storage = option if self.fixed else state.capacity
+        self.limit = option if self.fixed else int(max_capacity)
+        if not self.growing:
+            self.window = state.capacity
+            return
+        if initial is None:
+            margin = scene.breakage.config.max_fragments if scene.breakage is not None else 0
+            initial = capacity_bucket(extent + margin)
+        if int(initial) != initial or initial < 1:
+            raise ValueError(f"initial_capacity must be a positive integer, got {initial!r}")
+        self.window = int(min(max(int(initial), extent, 1), self.limit))
+
+    def next_window(self, needed: int = 0):
+        """The next bucket: at least twice the window, and 1.25 x the slots breakage asked for."""
+        return min(capacity_bucket(max(2 * self.window, math.ceil(1.25 * needed))), self.limit)
+
+
 def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: int = 2000,
              sample_every: int | None = None, record: Callable = default_record, progress: bool | None = None,
              throw: bool = True, output: str | None = None, summary: dict | None = None,
              params: SceneParams | None = None, max_neighbors: int | None = None,
-             wall_capacity: int | str | None = "auto", active_capacity: int | str | None = "auto") -> SimulationResult:
-    """Run ``n_steps`` steps of ``scene`` from ``state``.
+             wall_capacity: int | str | None = "auto", active_capacity: int | str | None = "auto",
+             capacity: int | str | None = "auto", initial_capacity: int | None = None,
+             max_capacity: int = MAX_CAPACITY) -> SimulationResult:
+    """Run ``n_steps`` steps of ``scene`` from ``state`` (one state, or replicates stacked
+    on a leading axis: then one vmapped run, without particle contacts).
 
     Args:
       chunk_steps: steps per compiled ``lax.scan`` chunk; errors are checked between chunks.
@@ -97,7 +172,8 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
         masses) every this many steps (rounded to whole chunks' boundaries: frames are taken
         at chunk ends, so choose chunk_steps accordingly); None: first and last only.
       record: ``fn(state, n_contacts, params) -> pytree`` of per-step values, stacked over
-        steps (a module-level function: it is part of the compile cache key).
+        steps (a module-level function: it is part of the compile cache key).  With
+        replicates the records are (R, steps, ...).
       progress: tqdm bar over chunks (default: when more than 10 chunks).
       throw: raise :class:`SimulationError` on a sticky error bit (else return, bits set).
       output: HDF5 path for frames + records + summary (written atomically).
@@ -106,28 +182,64 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
       wall_capacity: length of the list of particle-plane entries in reach ("auto", an int,
         or None: evaluate all C x P).  With particle contacts the list is re-selected at
         each neighbour-list build (entries within reach + skin/2, see
-        :func:`jaxbreak.broadphase.contact_lists.allocate_pairs`), else every step (:func:`wall_capacity_for`).
+        :func:`jaxbreak.broadphase.contact_lists.allocate_pairs`), else every step
+        (:func:`~jaxbreak.broadphase.contact_lists.wall_capacity_for`).
       active_capacity: length of the compacted list of particle pairs whose bounding
-        spheres overlap ("auto", None or an int; see :func:`jaxbreak.broadphase.contact_lists.allocate_pairs`).
-      Every capacity that overflows is doubled and its chunk re-run (never a silent loss).
+        spheres overlap ("auto", None or an int; see
+        :func:`jaxbreak.broadphase.contact_lists.allocate_pairs`).
+      capacity: particle slots of a breakage scene.  "auto": the step runs on the live
+        particles' slots plus a margin (``initial_capacity``, default the highest alive slot
+        plus one pattern, in a power-of-two bucket); when breakage runs out of free slots
+        the slots grow to the next bucket and the chunk is re-run from its start, so the
+        result equals a run that had enough slots from the start; the returned state has
+        the final number of slots.  An int: the same growth up to that many slots (a
+        fixed capacity: needing more raises, naming the capacity needed); the returned
+        state has exactly that many.  None: the state's own slots, no growth (overflow
+        raises).  Scenes without breakage always run on the state as given.
+      initial_capacity: the first slot window of a growing run (scenes estimate it from
+        the model's expected fragments); max_capacity: the most slots "auto" may grow to.
+      Every capacity that overflows is grown and its chunk re-run (never a silent loss).
     """
     if int(n_steps) != n_steps or n_steps < 0:
         raise ValueError(f"n_steps must be a non-negative integer, got {n_steps!r}")
     if int(chunk_steps) != chunk_steps or chunk_steps < 1:
         raise ValueError(f"chunk_steps must be a positive integer, got {chunk_steps!r}")
-    if state.capacity and state.wall_spring.shape[1] != (len(scene.walls) if scene.effects.walls else 0):
+    if state.capacity and state.wall_spring.shape[-2] != (len(scene.walls) if scene.effects.walls else 0):
         raise ValueError("state was built for a different number of walls than the scene has")
+    batched = state.position.ndim == 3
+    if batched and scene.effects.particle_contact:
+        raise ValueError("replicates (a batched state) are run without particle contacts; run scenes with "
+                         "particle contacts one state at a time")
     params = scene.params() if params is None else params
+    slots = _Capacity(scene, state, capacity, initial_capacity, max_capacity)
+    state = resize_state(state, slots.window)
     pairs = None
     if scene.effects.particle_contact:
         # the wall list is rebuilt with the neighbour list (no per-step selection)
         pairs = allocate_pairs(scene, params, state, max_neighbors=max_neighbors, active_capacity=active_capacity,
-                              wall_capacity=wall_capacity)
+                               wall_capacity=wall_capacity)
         wall_capacity = None
     cfg = scene.step_config()   # the neighbour list's static sizes live in its own pytree
-    wall_capacity = resolve_capacity(wall_capacity, "wall_capacity", lambda: wall_capacity_for(cfg, params, state))
+
+    buckets = [None] if cfg.vertex_buckets is None else list(range(len(cfg.vertex_buckets)))
+
+    def auto_wall_capacity(state):
+        """max(N/8, 1.5 x entries near a plane) over the replicates, in a size bucket
+        (fewer distinct compiled steps); one per vertex bucket when the scene has them."""
+        states = [state] if not batched else [jax.tree_util.tree_map(lambda x: x[r], state)
+                                              for r in range(state.position.shape[0])]
+        caps = [[wall_capacity_for(cfg, params, s, bucket=b) for s in states] for b in buckets]
+        if caps[0][0] is None:
+            return None
+        caps = tuple(capacity_bucket(max(c), minimum=8) for c in caps)
+        return caps if cfg.vertex_buckets is not None else caps[0]
+
+    wall_capacity = resolve_capacity(wall_capacity, "wall_capacity", lambda: auto_wall_capacity(state))
     if cfg.n_planes and wall_capacity is not None:
-        cfg = dataclasses.replace(cfg, wall_capacity=min(wall_capacity, state.capacity * cfg.n_planes))
+        if cfg.vertex_buckets is not None and not isinstance(wall_capacity, tuple):
+            wall_capacity = (wall_capacity,) * len(cfg.vertex_buckets)
+        # not capped at C x P: the list length must not depend on the slots (growing runs)
+        cfg = dataclasses.replace(cfg, wall_capacity=wall_capacity)
     chunk_steps = int(min(chunk_steps, max(n_steps, 1)))
     n_chunks = math.ceil(n_steps / chunk_steps) if n_steps else 0
     if sample_every is not None:
@@ -141,29 +253,41 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
     if show:
         from tqdm.auto import tqdm
         bar = tqdm(total=n_steps, unit="step", desc="jaxbreak")
+
+    def fail(message):
+        if bar is not None:
+            bar.close()
+        raise SimulationError(message)
+
     done = 0
     k = 0
     reallocations = 0
+    timings = {"compile_s": 0.0, "run_s": 0.0}
+    t_start = time.perf_counter()
     while done < n_steps:
         n = min(chunk_steps, n_steps - done)
-        fn = _compiled_chunk(cfg, n, record)
-        new_state, new_pairs, rec = fn(params, state, pairs)
-        list_errors = 0 if new_pairs is None else int(new_pairs.nbrs.error)
-        if (int(new_state.errors) | list_errors) & NONFINITE:
+        exe = _executable(cfg, n, record, batched, (params, state, pairs), timings)
+        t0 = time.perf_counter()
+        new_state, new_pairs, rec = jax.block_until_ready(exe(params, state, pairs))
+        timings["run_s"] = timings.get("run_s", 0.0) + time.perf_counter() - t0
+        state_errors = _bits(new_state.errors)
+        list_errors = 0 if new_pairs is None else _bits(new_pairs.nbrs.error)
+        if (state_errors | list_errors) & NONFINITE:
             # non-finite first: growing a capacity cannot help a blown-up state
-            if bar is not None:
-                bar.close()
             if throw:
-                raise SimulationError(f"step {int(new_state.step)}: "
-                                      f"{describe_errors((int(new_state.errors) | list_errors) & NONFINITE)}")
+                fail(f"step {int(np.max(new_state.step))}: {describe_errors((state_errors | list_errors) & NONFINITE)}")
             state, pairs = new_state, new_pairs
             records.append(jax.tree_util.tree_map(np.asarray, rec))
             done += n
             frames.append(_frame(state))
             break
-        if (int(new_state.errors) & ~int(state.errors) & ErrorCode.WALL_OVERFLOW) and cfg.wall_capacity is not None:
-            # Re-run the chunk with twice the wall-contact capacity: nothing is lost silently.
-            cfg = dataclasses.replace(cfg, wall_capacity=min(2 * cfg.wall_capacity, state.capacity * cfg.n_planes))
+        new_bits = state_errors & ~_bits(state.errors)
+        if (new_bits & ErrorCode.WALL_OVERFLOW) and cfg.wall_capacity is not None:
+            # Re-run the chunk with a larger wall-contact capacity: nothing is lost silently.
+            # At least twice as large, and enough for the entries near a plane at the chunk's
+            # end (fragments on a plate): one re-run (and one compile) instead of many.
+            cfg = dataclasses.replace(cfg, wall_capacity=_grown_wall_capacity(cfg.wall_capacity,
+                                                                              auto_wall_capacity(new_state)))
             reallocations += 1
             continue
         if pairs is not None and bool(overflowed(new_pairs)):
@@ -171,8 +295,24 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
             pairs = reallocate_pairs(scene, params, state, new_pairs)  # its bits say what overflowed
             reallocations += 1
             continue
+        if (new_bits & ErrorCode.SLOT_OVERFLOW) and slots.growing:
+            if slots.window >= slots.limit:
+                needed = _slots_needed(cfg, n, record, batched, params, state, pairs, slots.limit, 4 * slots.limit)
+                what = "the fixed capacity" if slots.fixed else "max_capacity"
+                gib = needed * _bytes_per_slot(state, pairs) / 2**30
+                fail(f"step {int(np.max(state.step))}: breakage needs more particle slots than {what} "
+                     f"({slots.limit}): at least {needed} (about {gib:.2g} GiB) for this chunk; pass capacity >= "
+                     f"{needed}" + (" (or capacity='auto')" if slots.fixed else ""))
+            grown = slots.next_window(int(np.max(np.asarray(new_state.slots_needed))))
+            # Re-run the chunk from its start with more slots: fragments are never dropped.
+            slots.window = grown
+            state = resize_state(state, grown)
+            if pairs is not None:
+                pairs = resize_pairs(pairs, grown, cfg.n_planes)
+            reallocations += 1
+            continue
         state, pairs = new_state, new_pairs
-        errors = int(state.errors)
+        errors = _bits(state.errors)
         records.append(jax.tree_util.tree_map(np.asarray, rec))
         done += n
         k += 1
@@ -183,18 +323,69 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
         elif every_chunks is None and done == n_steps:
             frames.append(_frame(state))
         if errors and throw:
-            if bar is not None:
-                bar.close()
-            raise SimulationError(f"step {int(state.step)}: {describe_errors(errors)}")
+            fail(f"step {int(np.max(state.step))}: {describe_errors(errors)}")
     if bar is not None:
         bar.close()
-    rec_all = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, 0), *records) if records else {}
-    frame_all = {key: np.stack([f[key] for f in frames]) for key in frames[0]}
+    if slots.fixed and slots.growing:
+        state = resize_state(state, slots.storage)
+        if pairs is not None:
+            pairs = resize_pairs(pairs, slots.storage, cfg.n_planes)
+    axis = 1 if batched else 0
+    rec_all = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis), *records) if records else {}
+    frame_all = _stack_frames(frames, state.capacity, batched)
+    timings["host_s"] = max(time.perf_counter() - t_start - timings["compile_s"] - timings["run_s"], 0.0)
     result = SimulationResult(state=state, records=rec_all, frames=frame_all, n_steps=done, pairs=pairs,
-                              reallocations=reallocations, config=cfg)
+                              reallocations=reallocations, config=cfg, timings=timings)
     if output is not None:
         write_result(output, result, summary=summary or {}, scene=scene)
     return result
+
+
+def _grown_wall_capacity(old, estimate):
+    """After WALL_OVERFLOW: at least the entries near a plane at the chunk's end, and twice
+    the old capacity where that does not grow it (per vertex bucket for tuples)."""
+    if not isinstance(old, tuple):
+        return max(2 * old, estimate or 0)
+    new = tuple(max(o, e) for o, e in zip(old, estimate))
+    return tuple(2 * o for o in old) if new == old else new
+
+
+def _slots_needed(cfg, n, record, batched, params, state, pairs, limit, max_capacity) -> int:
+    """Host, on the error path only: re-run the chunk with doubled slots until breakage
+    fits, to name the capacity a fixed-capacity run needs."""
+    window = state.capacity
+    while window < max_capacity:
+        window = capacity_bucket(2 * window)
+        trial_state = resize_state(state, window)
+        trial_pairs = None if pairs is None else resize_pairs(pairs, window, cfg.n_planes)
+        out, _, _ = _compiled_chunk(cfg, n, record, batched)(params, trial_state, trial_pairs)
+        if not _bits(out.errors) & ErrorCode.SLOT_OVERFLOW:
+            return live_extent(out)
+    return window
+
+
+
+
+def _stack_frames(frames, capacity: int, batched: bool) -> dict:
+    """Stack the frames, padding those taken with fewer slots (a growing run) with dead slots."""
+    axis = 1 if batched else 0
+    out = {}
+    for key in frames[0]:
+        parts = []
+        for f in frames:
+            x = f[key]
+            if x.ndim > axis and x.shape[axis] < capacity:
+                shape = list(x.shape)
+                shape[axis] = capacity - x.shape[axis]
+                pad = np.zeros(shape, x.dtype)
+                if key == "orientation":
+                    pad[..., 0] = 1
+                elif key == "mass":
+                    pad[...] = 1
+                x = np.concatenate([x, pad], axis)
+            parts.append(x)
+        out[key] = np.stack(parts)
+    return out
 
 
 def _frame(state: ParticleState) -> dict:

@@ -8,7 +8,17 @@
 """
 import os
 
+import tempfile  # noqa: E402
+
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# The suite (and the command lines it starts) caches pattern libraries and compiled steps in a
+# folder of its own, never in the user's cache.
+_CACHE = tempfile.mkdtemp(prefix="jaxbreak-test-cache-")
+os.environ.setdefault("JAXBREAK_CACHE_DIR", os.path.join(_CACHE, "patterns"))
+os.environ.setdefault("JAXBREAK_COMPILE_CACHE_DIR", os.path.join(_CACHE, "xla"))
+# ... and leaves JAX's global persistent-cache setting alone when a test calls the CLI's main()
+# in-process (tests of enable_compilation_cache itself clear this variable)
+os.environ.setdefault("JAXBREAK_COMPILE_CACHE", "0")
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

@@ -25,7 +25,6 @@ import dataclasses
 import hashlib
 import json
 import os
-import sys
 import time
 from typing import Sequence
 
@@ -34,6 +33,7 @@ import numpy as np
 from jaxbreak.breakage.library import PatternLibrary, build_library
 from jaxbreak.breakage.library_file import FORMAT_VERSION, load_library, save_library
 from jaxbreak.core.size_classes import check_size_classes
+from jaxbreak.core.version import VERSION
 from jaxbreak.core.validation import finite_number as _finite
 from jaxbreak.core.validation import positive_int as _positive_int
 from jaxbreak.core.validation import positive_number as _positive
@@ -130,9 +130,7 @@ def cache_folder(cache=None) -> str | None:
 
 
 def _package_version() -> str:
-    # The facade ``jaxbreak`` is loaded before any of its sub-modules, so it is in
-    # sys.modules here; it is not imported (no module inside the package imports a facade).
-    return str(getattr(sys.modules.get("jaxbreak"), "__version__", "unknown"))
+    return VERSION
 
 
 def _library_versions() -> dict[str, str]:

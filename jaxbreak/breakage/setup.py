@@ -137,6 +137,20 @@ class BreakageSetup:
         return BreakageConfig(delay=int(self.delay), n_classes=len(self.library.size_classes),
                               max_fragments=int(self._np["fragment_shape"].shape[2]), correction=corr)
 
+    def expected_fragments(self, energy_J_per_kg: float, shape: int = 0) -> float:
+        """Expected number of particles one impact of a ``shape`` particle (default the
+        initial one) at mass-specific energy E [J/kg] leaves (1 = no breakage): the
+        model's probabilities at E (Fig. 3) times the patterns' fragment counts.  Scenes use
+        it to size their first slot window (multiple breakage may add more; the runner
+        grows the slots when it does)."""
+        cls = int(self._np["shape_class"][shape])
+        probs = np.array([np.interp(float(energy_J_per_kg), self._knots, self._probs[cls][:, j])
+                          for j in range(self._probs.shape[2])])
+        if float(energy_J_per_kg) < self._min_e[cls]:
+            return 1.0
+        counts = np.maximum(self._np["n_fragments"][shape], 1)
+        return float(np.sum(probs * counts) / max(np.sum(probs), 1e-300))
+
     def tables(self, dtype) -> BreakageTables:
         f = jnp.dtype(dtype)
         t = self._np

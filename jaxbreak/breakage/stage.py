@@ -124,7 +124,8 @@ def _evaluate(state: ParticleState, params, fire, bc: BreakageConfig) -> Particl
     need = jnp.maximum(nf - 1, 0)
     start = jnp.cumsum(need) - need                                      # exclusive prefix sum
     free = ~state.alive
-    overflow = jnp.sum(need) > jnp.sum(free)
+    short = jnp.sum(need, dtype=jnp.int32) - jnp.sum(free, dtype=jnp.int32)
+    overflow = short > 0
     ok = breaks & ~overflow                                              # break nothing, raise on host
     free_rank = jnp.cumsum(free) - 1
     slot_of_rank = jnp.full((C,), C, jnp.int32).at[jnp.where(free, free_rank, C)].set(
@@ -141,7 +142,7 @@ def _evaluate(state: ParticleState, params, fire, bc: BreakageConfig) -> Particl
     rel_q = t.fragment_orientation[sid, choice]                          # (B, F, 4)
     q_parent = state.orientation[p]
     rot = quat.to_matrix(q_parent)                                       # (B, 3, 3)
-    arm = jnp.einsum("bij,bfj->bfi", rot, rel_pos)
+    arm = quat.matvec(rot[:, None], rel_pos)
     density = params.pairs.density[state.material_id[p]][:, None]
     mass = density * shapes.volume[frag_shape]
     # Linear momentum exactly: velocities about the fragments' common mass centre
@@ -156,7 +157,7 @@ def _evaluate(state: ParticleState, params, fire, bc: BreakageConfig) -> Particl
         omega_f = omega_f * t.velocity_factor
     elif bc.correction == "surface":
         ke = 0.5 * state.mass[p] * jnp.sum(state.velocity[p] ** 2, -1) + 0.5 * jnp.sum(
-            state.inertia[p] * jnp.einsum("bji,bj->bi", rot, omega) ** 2, -1)
+            state.inertia[p] * quat.matvec_t(rot, omega) ** 2, -1)
         loss = t.surface_energy * t.new_surface[sid, choice]
         scale = jnp.sqrt(jnp.clip(1 - loss / jnp.maximum(ke, 1e-30), 0, 1))
         vel = vel * scale[:, None, None]
@@ -186,5 +187,7 @@ def _evaluate(state: ParticleState, params, fire, bc: BreakageConfig) -> Particl
         key=put(state.key, frag_keys),
         wall_spring=put(state.wall_spring, jnp.zeros((B, F) + state.wall_spring.shape[1:], dtype)),
         errors=state.errors | jnp.where(overflow, ErrorCode.SLOT_OVERFLOW, 0).astype(jnp.int32),
+        # the slots this step would have needed: free slots past the capacity come next
+        slots_needed=jnp.maximum(state.slots_needed, jnp.where(overflow, C + short, 0)).astype(jnp.int32),
         breakage_events=state.breakage_events + jnp.sum(ok, dtype=jnp.int32),
     )

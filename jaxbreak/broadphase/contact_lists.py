@@ -28,7 +28,7 @@ from jaxbreak.core.validation import resolve_capacity
 from jaxbreak.physics.planes import plane_reach
 
 __all__ = ["PairState", "allocate_pairs", "reallocate_pairs", "overflowed", "broad_phase", "pair_entries",
-           "wall_capacity_for"]
+           "wall_capacity_for", "resize_pairs"]
 
 
 @jax.tree_util.register_dataclass
@@ -70,11 +70,11 @@ def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=No
       max_neighbors, cell_capacity: neighbour-list sizes (default: measured, x multiplier).
       active_capacity: length M of the compacted list of candidate pairs whose bounding
         spheres overlap, the only pairs the narrow phase evaluates; "auto": the larger of
-        C/4 and ``capacity_multiplier`` x the current count (at most C K); None: evaluate all
+        N/4 (N alive particles) and ``capacity_multiplier`` x the current count (at most C K); None: evaluate all
         C K candidates (no compaction).  Overflow sets ``CONTACT_OVERFLOW`` (the runner
         re-allocates and re-runs the chunk).
       wall_capacity: length M_w of the particle-plane list rebuilt with the neighbour list
-        (entries within reach of a plane + skin/2); "auto": the larger of C/8 and
+        (entries within reach of a plane + skin/2); "auto": the larger of N/8 and
         ``capacity_multiplier`` x the current count; None: the wall stage selects its
         entries itself every step.  Overflow sets ``WALL_LIST_OVERFLOW``.
     """
@@ -86,15 +86,17 @@ def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=No
                        max_neighbors=max_neighbors, cell_capacity=cell_capacity)
     C, K = nbrs.idx.shape
     count = lambda: int(jnp.sum(_bounding_overlap(nbrs.idx, state.position, jnp.asarray(radius), state.alive)))
+    # floors follow the live particles, not the capacity: spare slots change nothing
+    n_live = max(int(np.sum(np.asarray(state.alive))), 1)
     active_capacity = resolve_capacity(active_capacity, "active_capacity", lambda: max(
-        math.ceil(C / 4), math.ceil(capacity_multiplier * count()), 1))
+        math.ceil(n_live / 4), math.ceil(capacity_multiplier * count()), 1))
     slots = None if active_capacity is None else jnp.full((min(active_capacity, C * K),), C * K, jnp.int32)
     P = len([w for w in scene.walls if w.kind == "plane"]) if scene.effects.walls else 0
     reach = lambda: int(jnp.sum(plane_reach(params.walls, state.position, radius, state.alive,
                                             0.5 * nbrs.config.skin)))
     # validated even without planes: a bad option is an error, not ignored
     wall_capacity = resolve_capacity(wall_capacity, "wall_capacity", lambda: max(
-        math.ceil(C / 8), math.ceil(capacity_multiplier * reach()), 1) if P else None)
+        math.ceil(n_live / 8), math.ceil(capacity_multiplier * reach()), 1) if P else None)
     wall_slots = None if not (P and wall_capacity) else jnp.full((min(wall_capacity, C * P),), C * P, jnp.int32)
     pstate = PairState(nbrs=nbrs, spring=jnp.zeros((C, K, 3), state.dtype), partner=nbrs.idx,
                        active_slots=slots, max_active=jnp.zeros((), jnp.int32),
@@ -196,18 +198,60 @@ def broad_phase(cfg, params, state, geo, pstate: PairState) -> PairState:
 
 
 
-def wall_capacity_for(cfg, params, state, *, multiplier: float = 1.5) -> int | None:
+def wall_capacity_for(cfg, params, state, *, multiplier: float = 1.5, bucket: int | None = None) -> int | None:
     """Host: a capacity for the per-step particle-plane list of ``state`` (scenes without
     a neighbour list).
 
-    The larger of C/8 and ``multiplier`` x the entries within two bounding radii of a plane
-    (those that can reach it soon), at most C x P; None when the scene has no planes.
+    The larger of N/8 (N alive particles; spare slots change nothing) and ``multiplier`` x
+    the entries within two bounding radii of a plane (those that can reach it soon), at most
+    None when the scene has no planes.  Not capped at C x P: the list's length must not
+    depend on the number of slots (a growing run equals a run with spare slots).
     The step raises ``WALL_OVERFLOW`` when more entries are in reach; the runner then
     doubles the capacity and re-runs the chunk.
     """
     if not (cfg.effects.walls and cfg.n_planes) or state.capacity == 0:
         return None
     radius = params.shapes.radius[state.shape_id]
-    near = int(jnp.sum(plane_reach(params.walls, state.position, radius, state.alive, radius)))   # within 2 r
-    C, P = state.capacity, cfg.n_planes
-    return int(min(C * P, max(math.ceil(C / 8), math.ceil(multiplier * near), 1)))
+    alive = state.alive
+    if bucket is not None:   # the particles of one vertex bucket (StepConfig.vertex_buckets)
+        alive = alive & (params.shapes.vertex_bucket[state.shape_id] == bucket)
+    near = int(jnp.sum(plane_reach(params.walls, state.position, radius, alive, radius)))   # within 2 r
+    n_live = int(jnp.sum(alive))
+    return int(max(math.ceil(n_live / 8), math.ceil(multiplier * near), 1))
+
+
+def resize_pairs(pstate: PairState, capacity: int, n_planes: int) -> PairState:
+    """The same lists for a state resized to ``capacity`` slots (host; see
+    :func:`jaxbreak.world.state.resize_state`): rows appended empty (or cut, if empty),
+    sentinels moved from C to the new capacity, flat list entries re-addressed
+    (``n_planes``: the scene's plane count P of the wall list's ``i P + p`` entries).
+
+    Exact: the partners, springs, build references and rebuild count are kept, so the run
+    continues as if the lists had been allocated at the new capacity from the start.
+    """
+    nbrs = pstate.nbrs
+    C, K = nbrs.idx.shape
+    capacity = int(capacity)
+    if capacity == C:
+        return pstate
+    if capacity < C and bool(jnp.any(nbrs.idx[capacity:] < C)):
+        raise ValueError(f"capacity {capacity} would cut rows of the neighbour list that hold pairs")
+
+    def rows(x, fill):
+        if capacity < C:
+            return x[:capacity]
+        pad = jnp.broadcast_to(jnp.asarray(fill, x.dtype), (capacity - C,) + x.shape[1:])
+        return jnp.concatenate([x, pad], 0)
+
+    def partners(idx):
+        return rows(jnp.where(idx >= C, capacity, idx), capacity)
+
+    def flat(slots, width):
+        return None if slots is None else jnp.where(slots >= C * width, capacity * width, slots)
+
+    new_nbrs = dataclasses.replace(
+        nbrs, idx=partners(nbrs.idx), ref_positions=rows(nbrs.ref_positions, 0), ref_radii=rows(nbrs.ref_radii, 0),
+        ref_alive=rows(nbrs.ref_alive, False), config=nb.config_with_capacity(nbrs.config, capacity))
+    return dataclasses.replace(
+        pstate, nbrs=new_nbrs, spring=rows(pstate.spring, 0), partner=partners(pstate.partner),
+        active_slots=flat(pstate.active_slots, K), wall_slots=flat(pstate.wall_slots, n_planes))

@@ -659,6 +659,13 @@ def _max_segment_and_count(cfg: NeighborConfig, positions, radii, alive):
     return seg, _max_count(_dense_counting_config(cfg), positions, radii, alive)
 
 
+def config_with_capacity(cfg: NeighborConfig, capacity: int) -> NeighborConfig:
+    """``cfg`` for ``capacity`` slots (everything else kept; the row chunk re-bounded)."""
+    per_row = capacity if cfg.method == "dense" else (2 * cfg.reach + 1) ** 2 * cfg.cell_capacity
+    row_chunk = max(1, min(capacity, _CHUNK_ELEMENTS // max(per_row, 1)))
+    return dataclasses.replace(cfg, capacity=int(capacity), row_chunk=row_chunk)
+
+
 def allocate(
     positions,
     radii,

@@ -18,8 +18,9 @@ MIN_COMPILE_TIME_S = 0.5
 
 
 def compile_cache_folder() -> str | None:
-    """The folder :func:`enable_compilation_cache` uses, or None when ``JAXBREAK_CACHE=0``."""
-    if cache_disabled_by_env():
+    """The folder :func:`enable_compilation_cache` uses, or None when ``JAXBREAK_CACHE=0``
+    (both caches off) or ``JAXBREAK_COMPILE_CACHE=0`` (this one off)."""
+    if cache_disabled_by_env() or os.environ.get("JAXBREAK_COMPILE_CACHE", "").strip().lower() in ("0", "off", "false", "no"):
         return None
     return os.environ.get("JAXBREAK_COMPILE_CACHE_DIR", "") or os.path.join(user_cache_dir(), "jaxbreak", "xla")
 
@@ -29,7 +30,7 @@ def enable_compilation_cache(min_compile_time_s: float = MIN_COMPILE_TIME_S) -> 
 
     The folder is ``$JAXBREAK_COMPILE_CACHE_DIR``, else a folder the user already gave JAX
     (``JAX_COMPILATION_CACHE_DIR``), else ``<user cache dir>/jaxbreak/xla``;
-    ``JAXBREAK_CACHE=0`` (or ``off``) turns it off.  ``min_compile_time_s`` [s] is set as
+    ``JAXBREAK_CACHE=0`` (or ``off``) or ``JAXBREAK_COMPILE_CACHE=0`` turns it off.  ``min_compile_time_s`` [s] is set as
     ``jax_persistent_cache_min_compile_time_secs`` unless
     ``JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS`` is set.  Never raises: a folder that
     cannot be made or written, or a JAX without these options, leaves the cache off and

@@ -94,7 +94,8 @@ def _add_impact25(sub):
     p.add_argument("--dtype", choices=["float32", "float64"], default="float32")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--offset", type=float, default=0.0, help="explosion offset [m]")
-    p.add_argument("--capacity", type=_positive_int, default=None, help="particle slots (default: enough)")
+    p.add_argument("--capacity", type=_positive_int, default=None,
+                   help="fixed number of particle slots (default: grown on demand from the expected fragments)")
     p.add_argument("--out", default=None, help="write the summary JSON here (atomically)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_run_impact25)
@@ -138,6 +139,8 @@ def _add_shatter(sub):
     p.add_argument("--dtype", choices=["float32", "float64"], default="float32")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--model", default=None, help="breakage model JSON")
+    p.add_argument("--capacity", type=_positive_int, default=None,
+                   help="fixed number of particle slots (default: grown on demand from the expected fragments)")
     p.add_argument("--out", default="shatter.h5", help="HDF5 result file")
     p.add_argument("--png", default="shatter.png", help="snapshot coloured by particle mass")
     p.add_argument("--json", action="store_true")
@@ -152,7 +155,7 @@ def _run_shatter(args):
         n_particles=args.particles, height=args.height, duration=args.duration, resolution=args.resolution,
         breakage=not args.no_breakage, particle_contact=not args.no_particle_contact, levels=args.levels,
         stiffness=args.stiffness, dt=args.dt, dtype=args.dtype, seed=args.seed, model=args.model,
-        exact_polyhedra=args.exact_polyhedra), output=args.out, png=args.png)
+        exact_polyhedra=args.exact_polyhedra, capacity=args.capacity), output=args.out, png=args.png)
     out.pop("_result", None)
     out.update(output=args.out, png=args.png)
     return out
@@ -216,7 +219,10 @@ _EXTRA_COMMANDS = [_add_impact25, _add_patterns, _add_shatter, _add_chute, _add_
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from jaxbreak.cli.compile_cache import enable_compilation_cache
     from jaxbreak.runner import SimulationError
+
+    enable_compilation_cache()   # before anything is compiled: warm runs skip XLA compiles
 
     try:
         summary = args.func(args)

@@ -4,7 +4,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["multiply", "rotate", "rotate_inverse", "to_matrix", "from_axis_angle", "normalize",
+__all__ = ["multiply", "dot3", "matvec", "matvec_t", "rotate", "rotate_inverse", "to_matrix", "from_axis_angle", "normalize",
            "from_matrix_np", "random_np"]
 
 
@@ -30,14 +30,36 @@ def to_matrix(q):
     ], axis=-2)
 
 
+def dot3(a, b):
+    """(..., 3) · (..., 3) -> (...), written out (see :func:`matvec`)."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
+def matvec(m, v):
+    """``m @ v`` for (..., 3, 3) and (..., 3), written out element by element.
+
+    Not an ``einsum``: XLA lowers small batched contractions differently for different
+    batch sizes (loop order, fused multiply-adds), so a result would depend in its last
+    bits on how many slots the state has.  Written out, every slot gets exactly the same
+    operations whatever the capacity — which makes a run that grows its capacity equal
+    bit for bit to one that had it from the start.
+    """
+    return m[..., :, 0] * v[..., None, 0] + m[..., :, 1] * v[..., None, 1] + m[..., :, 2] * v[..., None, 2]
+
+
+def matvec_t(m, v):
+    """``m.T @ v`` for (..., 3, 3) and (..., 3) (see :func:`matvec`)."""
+    return m[..., 0, :] * v[..., 0, None] + m[..., 1, :] * v[..., 1, None] + m[..., 2, :] * v[..., 2, None]
+
+
 def rotate(q, v):
     """Rotate body-frame vectors ``v`` (..., 3) into the world frame."""
-    return jnp.einsum("...ij,...j->...i", to_matrix(q), v)
+    return matvec(to_matrix(q), v)
 
 
 def rotate_inverse(q, v):
     """Rotate world-frame vectors ``v`` (..., 3) into the body frame."""
-    return jnp.einsum("...ji,...j->...i", to_matrix(q), v)
+    return matvec_t(to_matrix(q), v)
 
 
 def from_axis_angle(axis, angle):
@@ -48,7 +70,9 @@ def from_axis_angle(axis, angle):
 
 def normalize(q):
     """Renormalise (..., 4) quaternions (guards against drift; never divides by zero)."""
-    norm = jnp.linalg.norm(q, axis=-1, keepdims=True)
+    # the sum written out (a reduction's order can depend on the array's size, see matvec)
+    norm = jnp.sqrt(q[..., 0:1] * q[..., 0:1] + q[..., 1:2] * q[..., 1:2] + q[..., 2:3] * q[..., 2:3]
+                    + q[..., 3:4] * q[..., 3:4])
     return q / jnp.where(norm > 0, norm, 1)
 
 

@@ -13,13 +13,14 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from jaxbreak.core.compaction import compact_mask
+from jaxbreak.core.quaternion import matvec
 
 __all__ = ["plane_contacts", "plane_entries", "plane_heights", "plane_reach", "world_vertices"]
 
 
 def world_vertices(position, rotation, body_vertices):
     """(B, 3), (B, 3, 3), (B, V, 3) -> (B, V, 3) world-frame vertices."""
-    return position[:, None, :] + jnp.einsum("cij,cvj->cvi", rotation, body_vertices)
+    return position[:, None, :] + matvec(rotation[:, None], body_vertices)
 
 
 def _dot3(a, b):
@@ -62,14 +63,15 @@ def plane_entries(walls, position, bounding_radius, alive, capacity: int | None)
     return particle, flat % P, flat, count
 
 
-def plane_contacts(walls, plane, position, radius, is_sphere, vertices=None):
+def plane_contacts(walls, plane, position, radius, is_sphere, vertices=None, n_vertices=None):
     """Contacts of a flat list of E particle-plane entries.
 
     Args:
       walls: :class:`~jaxbreak.walls.WallTable`;  plane: (E,) plane index of each entry.
       position: (E, 3) centroids [m];  radius: (E,) sphere radii [m];  is_sphere: (E,) bool.
       vertices: (E, V, 3) world vertices of the entries' particles, or None when the scene
-        has no polyhedra.
+        has no polyhedra;  n_vertices: (E,) how many of them are real (the rest is padding,
+        ignored), or None: all.
     Returns:
       depth (E,) [m] (<= 0: no contact), normal (E, 3), point (E, 3) [m].
     """
@@ -82,13 +84,17 @@ def plane_contacts(walls, plane, position, radius, is_sphere, vertices=None):
         depth, point = sphere_depth, sphere_point
     else:
         pen = -(_dot3(vertices, n[:, None, :]) - _dot3(c, n)[:, None])   # (E, V) penetration per vertex
+        if n_vertices is not None:   # padding repeats vertex 0: it must not weigh more
+            real = jnp.arange(pen.shape[1], dtype=jnp.int32)[None, :] < n_vertices[:, None]
+            pen = jnp.where(real, pen, -jnp.inf)
         poly_depth = jnp.max(pen, axis=-1)
+        finite_pen = jnp.where(jnp.isfinite(pen), pen, 0)
         w = jnp.maximum(pen, 0)
         has = jnp.sum(w, axis=-1) > 0
         # deepest vertex when nothing penetrates (only used for masking anyway)
         w = jnp.where(has[:, None], w, jnp.where(pen == poly_depth[:, None], 1.0, 0.0).astype(w.dtype))
         wsum = jnp.sum(w, axis=-1)
-        proj = vertices + pen[..., None] * n[:, None, :]                 # on the plane
+        proj = vertices + finite_pen[..., None] * n[:, None, :]          # on the plane
         poly_point = jnp.sum(w[..., None] * proj, axis=1) / wsum[:, None]
         depth = jnp.where(is_sphere, sphere_depth, poly_depth)
         point = jnp.where(is_sphere[:, None], sphere_point, poly_point)

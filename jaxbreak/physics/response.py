@@ -4,7 +4,8 @@ Plane walls, mesh walls and particle pairs all produce contacts as (depth, norma
 and all respond through :func:`respond`: relative velocity at the contact point, the pair's
 parameters gathered from the table, the registered normal law (:mod:`jaxbreak.physics.laws`),
 the tangential spring with its Coulomb cap, rolling friction, and the lever-arm torques on
-both bodies.  :func:`accumulate` sums contacts per particle in one scatter.
+both bodies.  Dot products are written out (:func:`~jaxbreak.core.quaternion.dot3`), so a
+contact's result does not depend on how many contacts are evaluated with it.  :func:`accumulate` sums contacts per particle in one scatter.
 
 Conventions (any leading shape ``...``): ``normal`` points from body A (a wall, or the first
 particle of a pair) to body B, ``depth`` > 0 is overlap [m], ``v_rel`` is the velocity of B's
@@ -25,6 +26,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxbreak.core.compaction import scatter_rows
+from jaxbreak.core.quaternion import dot3
 from jaxbreak.physics.laws import ContactLaw
 
 __all__ = ["ContactParams", "Body", "Response", "gather_params", "normal_force", "contact_forces", "respond",
@@ -55,7 +57,7 @@ def gather_params(pairs, mat_a, mat_b) -> ContactParams:
 
 
 def _safe_norm(v, eps):
-    sq = jnp.sum(v * v, axis=-1)
+    sq = dot3(v, v)
     ok = sq > eps * eps
     return jnp.where(ok, jnp.sqrt(jnp.where(ok, sq, 1)), 0), ok
 
@@ -82,7 +84,7 @@ def contact_forces(law: ContactLaw, p: ContactParams, depth, normal, v_rel, w_re
       ``force`` is added by the caller), f_n (...) [N], new spring (..., 3).
     """
     touching = depth > 0
-    vn = jnp.sum(v_rel * normal, axis=-1)
+    vn = dot3(v_rel, normal)
     fn, kt, ct = normal_force(law, p, depth, -vn, m_eff, r_eff)
     force = fn[..., None] * normal  # on B, along +normal (A pushes B away)
     new_spring = jnp.zeros_like(spring)
@@ -90,7 +92,7 @@ def contact_forces(law: ContactLaw, p: ContactParams, depth, normal, v_rel, w_re
         vt = v_rel - vn[..., None] * normal
         # Rotate the stored spring into the current tangent plane, keeping its length.
         old_len, _ = _safe_norm(spring, 0)
-        proj = spring - jnp.sum(spring * normal, axis=-1, keepdims=True) * normal
+        proj = spring - dot3(spring, normal)[..., None] * normal
         proj_len, proj_ok = _safe_norm(proj, 1e-30)
         xi = jnp.where(proj_ok[..., None], proj * (old_len / jnp.where(proj_ok, proj_len, 1))[..., None], 0)
         xi = xi + vt * dt

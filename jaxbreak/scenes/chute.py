@@ -160,7 +160,8 @@ def run_chute(opts: ChuteOptions, *, output: str | None = None, png: str | None 
                                            for k, d in enumerate(TABLE5_CHUTE)},
                "mass_on_lower_belt_kg": float(m[on_lower].sum()),
                "kinetic_energy_final_J": float(res.records["kinetic_energy"][-1]),
-               "n_walls": len(scene.walls)}
+               "n_walls": len(scene.walls), "patterns_s": 0.0, "compile_s": res.timings["compile_s"],
+               "run_s": res.timings["run_s"]}
     if output is not None:
         from jaxbreak.io.results import write_result
         write_result(output, res, summary=summary, scene=scene)

@@ -150,11 +150,15 @@ def run_drop(opts: DropOptions, *, shape: ShapeTemplate | None = None, return_re
 
     fn, params = _batched_drop(scene.step_config(), n_steps), scene.params()
     t0 = time.perf_counter()
-    rec = jax.tree_util.tree_map(np.asarray, fn(params, batch))
-    compute_s = time.perf_counter() - t0
+    exe = fn.lower(params, batch).compile()      # compile apart from the run, to report both
+    t1 = time.perf_counter()
+    rec = jax.tree_util.tree_map(np.asarray, exe(params, batch))
+    t2 = time.perf_counter()
+    compute_s = t2 - t0
     per = [_summarise(rec["cf"][i], rec["vz"][i], rec["contacts"][i], scene.dt, opts.velocity) for i in range(n)]
     summary = _drop_summary(opts, scene, shape, m, per, n_steps)
-    summary["compute_s"] = compute_s   # the compiled batch (includes compilation on a first call)
+    summary["compute_s"] = compute_s   # compile + run of the batch
+    summary.update(patterns_s=0.0, compile_s=t1 - t0, run_s=t2 - t1)
     if return_records:
         return summary, rec
     return summary

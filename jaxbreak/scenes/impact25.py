@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 
 import jax
 import jax.numpy as jnp
@@ -16,13 +17,12 @@ from jaxbreak.physics import laws
 from jaxbreak.world import materials as mat
 from jaxbreak.breakage.setup import BreakageSetup
 from jaxbreak.breakage.model import default_model, load_model
-from jaxbreak.breakage.library import build_library
+from jaxbreak.breakage.cache import cached_library
 from jaxbreak.world.scene import Effects, Scene
 from jaxbreak.observables import psd_fractions, psd_record
 from jaxbreak.world.shapes import uv_sphere
-from jaxbreak.runner import SimulationError, run_steps
-from jaxbreak.core.errors import describe_errors
-from jaxbreak.world.state import random_orientations
+from jaxbreak.runner import simulate
+from jaxbreak.world.state import capacity_bucket, random_orientations
 from jaxbreak.world.walls import plane
 
 __all__ = ["ImpactOptions", "impact_scene", "run_impact", "scene_force_law"]
@@ -74,14 +74,17 @@ def scene_force_law(stiffness: float, restitution: float) -> tuple[float, float]
 
 def sinter_breakage(*, diameter, density, resolution, size_classes, levels, pattern_seed, explosion_offset,
                     stiffness, model_path, delay, velocity_factor=None, surface_energy=None, library=None):
-    """(library, model, BreakageSetup, force-law source) of a sinter particle.
+    """(library, model, BreakageSetup, force-law source, pattern-cache status) of a sinter
+    particle (the status: "hit", "miss", "disabled", ... or "given" for a passed library).
 
     Without a model file the embedded illustrative model is used with the force law of the
     scene's Hooke stiffness (b = 1/2, A = √k g(ζ), sinter-steel restitution)."""
-    if library is None:
+    cache_status = "given"
+    if library is None:   # built once, then loaded from the pattern cache (jaxbreak.breakage.cache)
         parent = uv_sphere(diameter, resolution, name=size_classes[0])
-        library = build_library(parent, density=density, size_classes=list(size_classes),
-                                levels=levels, seed=pattern_seed, explosion_offset=explosion_offset)
+        library, info = cached_library(parent, density=density, size_classes=list(size_classes),
+                                       levels=levels, seed=pattern_seed, explosion_offset=explosion_offset)
+        cache_status = info.status
     inter = mat.SHATTER_INTERACTIONS[("sinter", "steel")]
     if model_path is None:
         A, b = scene_force_law(stiffness, inter.restitution)
@@ -91,7 +94,7 @@ def sinter_breakage(*, diameter, density, resolution, size_classes, levels, patt
         model = load_model(model_path)
         source = f"model file {model_path}"
     setup = BreakageSetup(library, model, delay=delay, velocity_factor=velocity_factor, surface_energy=surface_energy)
-    return library, model, setup, source
+    return library, model, setup, source, cache_status
 
 
 def auto_dt(kwargs, dt=None, cap=5e-6):
@@ -102,8 +105,9 @@ def auto_dt(kwargs, dt=None, cap=5e-6):
 
 
 def impact_scene(opts: ImpactOptions, *, library=None):
-    """(scene, model, force-law source) for the options."""
-    library, model, setup, source = sinter_breakage(
+    """(scene, model, force-law source) for the options (the pattern-cache status is kept
+    as ``scene.pattern_cache``)."""
+    library, model, setup, source, cache_status = sinter_breakage(
         diameter=opts.diameter, density=opts.density, resolution=opts.resolution, size_classes=opts.size_classes,
         levels=opts.levels, pattern_seed=opts.pattern_seed, explosion_offset=opts.explosion_offset,
         stiffness=opts.stiffness, model_path=opts.model, delay=opts.delay, velocity_factor=opts.velocity_factor,
@@ -114,7 +118,9 @@ def impact_scene(opts: ImpactOptions, *, library=None):
                   effects=Effects(gravity=True, walls=True, particle_contact=False, friction=True, breakage=True),
                   law="hooke", stiffness=opts.stiffness, dtype=opts.dtype, class_names=library.size_classes,
                   breakage=setup)
-    return Scene(dt=auto_dt(kwargs, opts.dt), **kwargs), model, source
+    scene = Scene(dt=auto_dt(kwargs, opts.dt), **kwargs)
+    scene.pattern_cache = cache_status
+    return scene, model, source
 
 
 def _grid(n, spacing):
@@ -123,33 +129,35 @@ def _grid(n, spacing):
     return (ij - (side - 1) / 2) * spacing
 
 
-def run_impact(opts: ImpactOptions, *, library=None, return_states: bool = False):
-    """Run the scene; returns the summary (and the final batched state if asked)."""
+def run_impact(opts: ImpactOptions, *, library=None, return_states: bool = False, chunk_steps: int | None = None):
+    """Run the scene (all replicates as one vmapped run); returns the summary (and the
+    final batched state and the records if asked).
+
+    The particle slots start at the expected number of particles after the impact (the
+    model's fragments at E = v²/2, :meth:`~jaxbreak.breakage.setup.BreakageSetup.expected_fragments`)
+    and grow if breakage needs more (``opts.capacity`` fixes them instead)."""
+    t0 = time.perf_counter()
     scene, model, source = impact_scene(opts, library=library)
+    patterns_s = time.perf_counter() - t0
     setup = scene.breakage
-    tables = setup._np
     n = int(opts.n_particles)
     parent = scene.shapes[0]
-    max_leaves = int(tables["n_fragments"].max())
-    capacity = opts.capacity or n * max_leaves + n
     gap = 1e-3
     xy = _grid(n, 1.6 * opts.diameter)
     pos = np.column_stack([xy, np.full(n, parent.radius + gap)])
     t_contact = math.pi * math.sqrt(parent.mass(opts.density) / opts.stiffness)
     n_steps = int(math.ceil((gap / opts.velocity + 1.5 * t_contact) / scene.dt)) + 2 * opts.delay + 100
-    states = [scene.make_state(capacity=capacity, position=pos, velocity=[0, 0, -opts.velocity],
+    states = [scene.make_state(capacity=n, position=pos, velocity=[0, 0, -opts.velocity],
                                orientation=random_orientations(n, 7919 * (opts.seed + r)), seed=opts.seed + r)
               for r in range(opts.replicates)]
     batch = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
-    cfg, params = scene.step_config(), scene.params()
-    final, _, rec = jax.jit(jax.vmap(lambda s: run_steps(cfg, params, s, n_steps, record=psd_record)))(batch)
-    errors = np.asarray(final.errors)
-    if np.any(errors):
-        bits = int(np.bitwise_or.reduce(errors))
-        needed = ""
-        if bits & 2:
-            needed = f" (capacity {capacity} was too small; pass a larger capacity)"
-        raise SimulationError(f"impact25: {describe_errors(bits)}{needed}")
+    expected = setup.expected_fragments(0.5 * opts.velocity**2)
+    initial = capacity_bucket(math.ceil(1.25 * n * expected))
+    capacity = "auto" if opts.capacity is None else int(opts.capacity)
+    res = simulate(scene, batch, n_steps, chunk_steps=chunk_steps or max(n_steps // 4, 1), record=psd_record,
+                   capacity=capacity, initial_capacity=initial, sample_every=None)
+    final, rec = res.state, res.records
+    capacity = final.capacity
     cm = np.asarray(rec["class_mass"])[:, -1]          # (R, J) at the end
     psd = psd_fractions(cm)
     classes = list(scene.class_names)
@@ -158,7 +166,10 @@ def run_impact(opts: ImpactOptions, *, library=None, return_states: bool = False
     out = {
         "scene": "impact25", "velocity_m_s": opts.velocity, "specific_energy_J_per_kg": 0.5 * opts.velocity**2,
         "n_particles": n, "replicates": opts.replicates, "particle_mass_kg": parent.mass(opts.density),
-        "dt_s": scene.dt, "steps": n_steps, "capacity": capacity, "dtype": opts.dtype, "levels": opts.levels,
+        "dt_s": scene.dt, "steps": n_steps, "capacity": capacity, "initial_capacity": initial,
+        "expected_fragments_per_particle": expected, "capacity_reallocations": res.reallocations,
+        "dtype": opts.dtype, "levels": opts.levels,
+        "patterns_s": patterns_s, "pattern_cache": scene.pattern_cache, "compile_s": res.timings["compile_s"], "run_s": res.timings["run_s"],
         "breakage_delay_steps": opts.delay, "stiffness_N_per_m": opts.stiffness,
         "force_law": {"A": model.force_law_A, "b": model.force_law_b, "source": source},
         "model_provenance": model.provenance,

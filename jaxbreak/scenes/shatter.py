@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 
 import numpy as np
 
@@ -21,6 +22,7 @@ from jaxbreak.io.plots import snapshot_png
 from jaxbreak.world.scene import Effects, Scene
 from jaxbreak.observables import psd_fractions, psd_record
 from jaxbreak.world.shapes import uv_sphere
+from jaxbreak.world.state import capacity_bucket
 from jaxbreak.runner import simulate
 from jaxbreak.world.walls import plane
 from jaxbreak.scenes.impact25 import DEFAULT_CLASSES, auto_dt, sinter_breakage
@@ -76,7 +78,7 @@ def shatter_scene(opts: ShatterOptions):
     effects = Effects(gravity=True, walls=True, particle_contact=opts.particle_contact, friction=True,
                       rolling_friction=True, breakage=opts.breakage)
     if opts.breakage:
-        library, model, setup, source = sinter_breakage(
+        library, model, setup, source, cache_status = sinter_breakage(
             diameter=opts.diameter, density=opts.density, resolution=opts.resolution,
             size_classes=opts.size_classes, levels=opts.levels, pattern_seed=opts.seed,
             explosion_offset=opts.explosion_offset,
@@ -84,6 +86,7 @@ def shatter_scene(opts: ShatterOptions):
         kwargs = dict(common, shapes=library.templates, effects=effects, class_names=library.size_classes,
                       breakage=setup)
         extra = {"force_law": {"A": model.force_law_A, "b": model.force_law_b, "source": source},
+                 "pattern_cache": cache_status,
                  "model_provenance": model.provenance}
     else:
         kwargs = dict(common, shapes=[uv_sphere(opts.diameter, opts.resolution, name=opts.size_classes[0],
@@ -108,29 +111,35 @@ def _charge(opts: ShatterOptions, rng):
 def run_shatter(opts: ShatterOptions, *, output: str | None = None, png: str | None = None, progress=None) -> dict:
     from jaxbreak.core.quaternion import random_np
 
+    t0 = time.perf_counter()
     scene, extra = shatter_scene(opts)
+    patterns_s = time.perf_counter() - t0
     rng = np.random.default_rng(opts.seed)
     pos = _charge(opts, rng)
     n = len(pos)
     v_impact = math.sqrt(2 * 9.81 * opts.height)
-    if opts.capacity is not None:
-        capacity = opts.capacity
-    elif opts.breakage:
-        capacity = n * int(scene.breakage._np["n_fragments"].max()) + n
-    else:
-        capacity = n
+    initial = None
+    if opts.breakage:
+        # first slot window: the expected particles after every charge particle broke once at
+        # the drop's specific energy g h (Fig. 3); the runner grows it if breakage needs more
+        expected = scene.breakage.expected_fragments(9.81 * opts.height)
+        initial = capacity_bucket(math.ceil(1.25 * n * expected))
+    capacity = n
     state = scene.make_state(capacity=capacity, position=pos, velocity=[0, 0, -v_impact],
                              orientation=random_np(rng, n), seed=opts.seed)
     n_steps = int(math.ceil(opts.duration / scene.dt))
     summary = {"scene": "shatter", "n_particles": n, "drop_height_m": opts.height,
                "impact_velocity_m_s": v_impact, "specific_energy_J_per_kg": 0.5 * v_impact**2,
-               "dt_s": scene.dt, "steps": n_steps, "duration_s": opts.duration, "capacity": capacity,
+               "dt_s": scene.dt, "steps": n_steps, "duration_s": opts.duration,
                "dtype": opts.dtype, "breakage": opts.breakage, "particle_contact": opts.particle_contact,
                "resolution": opts.resolution, **extra}
     record = psd_record if opts.breakage else None
     kw = {"record": record} if record is not None else {}
     res = simulate(scene, state, n_steps, chunk_steps=opts.chunk_steps, sample_every=opts.chunk_steps,
-                   progress=progress, **kw)
+                   progress=progress, capacity="auto" if opts.capacity is None else int(opts.capacity),
+                   initial_capacity=initial, **kw)
+    summary.update(capacity=res.state.capacity, initial_capacity=initial, capacity_reallocations=res.reallocations,
+                   patterns_s=patterns_s, compile_s=res.timings["compile_s"], run_s=res.timings["run_s"])
     final = res.state
     alive = np.asarray(final.alive)
     mass = np.asarray(final.mass, np.float64)[alive]

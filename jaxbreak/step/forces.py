@@ -45,5 +45,6 @@ def particle_geometry(cfg, params, state) -> ParticleGeometry:
     rot = verts = None
     if cfg.has_polyhedra:
         rot = quat.to_matrix(state.orientation)
-        verts = world_vertices(state.position, rot, shapes.vertices[state.shape_id])
+        if cfg.vertex_buckets is None:   # (with buckets the plane stage transforms its entries only)
+            verts = world_vertices(state.position, rot, shapes.vertices[state.shape_id])
     return ParticleGeometry(rot, shapes.radius[state.shape_id], shapes.is_sphere[state.shape_id], verts)

@@ -19,7 +19,7 @@ def gravity_stage(cfg, params, state, forces: Forces) -> Forces:
 def _free_rotation(q, omega, inertia, dt):
     """Torque-free drift of orientation over dt by the symmetric principal-axis splitting."""
     rot = quat.to_matrix(q)
-    ang_body = inertia * jnp.einsum("cji,cj->ci", rot, omega)          # L in the body frame
+    ang_body = inertia * quat.matvec_t(rot, omega)          # L in the body frame
     eye = jnp.eye(3, dtype=q.dtype)
 
     def about(a, h, q, lb):
@@ -51,13 +51,13 @@ def integrate_stage(cfg, state, forces: Forces):
     if cfg.effects.rotation and not cfg.has_polyhedra:
         # spheres only: isotropic inertia, so ω += τ/I Δt and the drift is one exact rotation
         omega = omega + jnp.where(alive, torque / state.inertia[:, :1], 0) * dt
-        w = jnp.linalg.norm(omega, axis=-1)
+        w = jnp.sqrt(quat.dot3(omega, omega))
         axis = omega / jnp.where(w > 0, w, 1)[:, None]
         q = quat.normalize(quat.multiply(quat.from_axis_angle(axis, w * dt), q))
     elif cfg.effects.rotation:
         rot = quat.to_matrix(q)
         # Δω = R I⁻¹ Rᵀ τ Δt (angular-momentum kick at fixed orientation)
-        d_omega = jnp.einsum("cij,cj->ci", rot, jnp.einsum("cji,cj->ci", rot, torque) / state.inertia) * dt
+        d_omega = quat.matvec(rot, quat.matvec_t(rot, torque) / state.inertia) * dt
         omega = omega + jnp.where(alive, d_omega, 0)
         q, omega = _free_rotation(q, omega, state.inertia, dt)
     return state.replace(position=pos, velocity=vel, orientation=q, angular_velocity=omega,

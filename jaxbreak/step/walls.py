@@ -4,14 +4,58 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from jaxbreak.core.compaction import pad_row
+from jaxbreak.core import quaternion as quat
+from jaxbreak.core.compaction import compact_mask, pad_row
 from jaxbreak.core.errors import ErrorCode
 from jaxbreak.physics.meshes import mesh_contacts
-from jaxbreak.physics.planes import plane_contacts, plane_entries
+from jaxbreak.physics.planes import plane_contacts, plane_entries, plane_reach
 from jaxbreak.physics.response import Body, accumulate, respond
 from jaxbreak.step.forces import Forces
 
 __all__ = ["wall_stage", "plane_stage", "mesh_stage"]
+
+
+def _plane_entries_response(cfg, params, state, geo, part, plane, flat, vertices, n_vertices):
+    """Contacts and response of the particle-plane entries ``part``/``plane``/``flat``."""
+    walls = params.walls
+    C, P = state.capacity, cfg.n_planes
+    take = lambda x: pad_row(x)[part]
+    pos = take(state.position)
+    radius = take(geo.radius)
+    depth, normal, point = plane_contacts(walls, plane, pos, radius, take(geo.is_sphere), vertices, n_vertices)
+    depth = jnp.where(take(state.alive), depth, -1)
+    spring = pad_row(state.wall_spring[:, :P].reshape(C * P, 3))[flat]
+    return respond(cfg.law, params.pairs, walls.plane_material[plane], take(state.material_id), depth, normal, point,
+                   Body(None, walls.plane_velocity[plane], None),
+                   Body(pos, take(state.velocity), take(state.angular_velocity)),
+                   take(state.mass), radius, spring, cfg.dt)
+
+
+def bucketed_plane_stage(cfg, params, state, geo):
+    """Planes, one list per vertex bucket (``cfg.vertex_buckets``): the entries of shapes of
+    bucket b are evaluated with that bucket's V_b vertices only, so a fragment never pays
+    for a parent's geometry.  Each bucket's list holds ``cfg.wall_capacity[b]`` entries
+    whose bounding sphere reaches a plane now (overflow: ``WALL_OVERFLOW``, the runner grows
+    the capacities and re-runs the chunk)."""
+    walls, shapes = params.walls, params.shapes
+    C, P = state.capacity, cfg.n_planes
+    errors = state.errors
+    reach = plane_reach(walls, state.position, geo.radius, state.alive)          # (C, P)
+    bucket = shapes.vertex_bucket[state.shape_id]
+    totals = None
+    springs = jnp.zeros((C * P, 3), state.dtype)
+    for b, capacity in enumerate(cfg.wall_capacity):
+        flat, count = compact_mask(reach & (bucket == b)[:, None], capacity)
+        errors = errors | jnp.where(count > capacity, ErrorCode.WALL_OVERFLOW, 0).astype(jnp.int32)
+        part, plane = jnp.where(flat < C * P, flat // P, C), flat % P
+        sid = pad_row(state.shape_id)[part]
+        rot = quat.to_matrix(pad_row(state.orientation)[part])
+        verts = pad_row(state.position)[part][:, None, :] + quat.matvec(rot[:, None], shapes.bucket_vertices[b][sid])
+        r = _plane_entries_response(cfg, params, state, geo, part, plane, flat, verts, shapes.n_vertices[sid])
+        out = accumulate(part, r.force, r.torque_b, r.normal_force, r.touching, C)
+        totals = out if totals is None else tuple(a + x for a, x in zip(totals, out))
+        springs = springs.at[flat].set(r.spring, mode="drop")      # buckets are disjoint
+    return totals, springs.reshape(C, P, 3), errors
 
 
 def plane_stage(cfg, params, state, geo, wall_list=None):
@@ -21,6 +65,8 @@ def plane_stage(cfg, params, state, geo, wall_list=None):
 
     Returns ``((force, torque, cf, n_contacts), springs (C, P, 3), errors)``.
     """
+    if cfg.vertex_buckets is not None and wall_list is None:
+        return bucketed_plane_stage(cfg, params, state, geo)
     walls = params.walls
     C, P = state.capacity, cfg.n_planes
     errors = state.errors
@@ -31,17 +77,11 @@ def plane_stage(cfg, params, state, geo, wall_list=None):
         part, plane, flat, count = plane_entries(walls, state.position, geo.radius, state.alive, cfg.wall_capacity)
         if cfg.wall_capacity is not None:
             errors = errors | jnp.where(count > cfg.wall_capacity, ErrorCode.WALL_OVERFLOW, 0).astype(jnp.int32)
-    take = lambda x: pad_row(x)[part]
-    pos = take(state.position)
-    verts = None if geo.vertices is None else take(geo.vertices)
-    radius = take(geo.radius)
-    depth, normal, point = plane_contacts(walls, plane, pos, radius, take(geo.is_sphere), verts)
-    depth = jnp.where(take(state.alive), depth, -1)
-    spring = pad_row(state.wall_spring[:, :P].reshape(C * P, 3))[flat]
-    r = respond(cfg.law, params.pairs, walls.plane_material[plane], take(state.material_id), depth, normal, point,
-                Body(None, walls.plane_velocity[plane], None),
-                Body(pos, take(state.velocity), take(state.angular_velocity)),
-                take(state.mass), radius, spring, cfg.dt)
+    verts = n_verts = None
+    if geo.vertices is not None:
+        verts = pad_row(geo.vertices)[part]
+        n_verts = params.shapes.n_vertices[pad_row(state.shape_id)[part]]
+    r = _plane_entries_response(cfg, params, state, geo, part, plane, flat, verts, n_verts)
     out = accumulate(part, r.force, r.torque_b, r.normal_force, r.touching, C)
     # entries not evaluated cannot touch: their springs are dropped (zero)
     springs = jnp.zeros((C * P, 3), r.spring.dtype).at[flat].set(r.spring, mode="drop").reshape(C, P, 3)

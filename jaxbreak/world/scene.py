@@ -15,7 +15,7 @@ import jax.numpy as jnp
 
 from jaxbreak.world import materials as mat
 from jaxbreak.physics.laws import ContactLaw, PairLimits, get_law
-from jaxbreak.world.shapes import ShapeTable, ShapeTemplate, build_shape_table
+from jaxbreak.world.shapes import ShapeTable, ShapeTemplate, build_shape_table, vertex_buckets
 from jaxbreak.world.walls import Wall, WallTable, build_wall_table
 
 __all__ = ["Effects", "StepConfig", "SceneParams", "Scene"]
@@ -49,7 +49,10 @@ class StepConfig:
     domain_upper: tuple | None = None
     breakage: object | None = None      # jaxbreak.breakage.BreakageConfig (static part)
     exact_polyhedra: bool = True        # polyhedron pairs: exact SAT (True) or face-normal SAT
-    wall_capacity: int | None = None    # compacted particle-plane entries (None: all C x P)
+    wall_capacity: int | tuple | None = None   # compacted particle-plane entries (None: all C x P;
+    #                                            a tuple: one capacity per vertex bucket)
+    vertex_buckets: tuple | None = None  # padded vertex counts of the shape buckets the plane stage
+    #                                      evaluates separately (None: one padded table)
 
     @property
     def n_walls(self) -> int:
@@ -193,10 +196,23 @@ class Scene:
             domain_lower=lo, domain_upper=hi,
             breakage=self.breakage.config if (e.breakage and self.breakage is not None) else None,
             exact_polyhedra=self.exact_polyhedra,
+            vertex_buckets=self._vertex_buckets(),
         )
 
+    def _vertex_buckets(self):
+        """Shape buckets by vertex count for the per-step plane stage (scenes of polyhedra of
+        very different sizes without particle contacts: parents and their fragments)."""
+        e = self.effects
+        if not (e.walls and any(w.kind == "plane" for w in self.walls)) or e.particle_contact:
+            return None
+        if not any(not s.is_sphere for s in self.all_shapes):
+            return None
+        buckets = vertex_buckets(self.all_shapes)
+        return buckets if len(buckets) > 1 else None
+
     def params(self) -> SceneParams:
-        shapes = build_shape_table(self.all_shapes, dtype=self.dtype, class_names=self.class_names)
+        shapes = build_shape_table(self.all_shapes, dtype=self.dtype, class_names=self.class_names,
+                                   buckets=self._vertex_buckets())
         has_mesh = self.effects.walls and any(w.kind == "mesh" for w in self.walls)
         if (self.effects.particle_contact or has_mesh) and any(not s.is_sphere for s in self.all_shapes):
             from jaxbreak.physics.features import attach_features

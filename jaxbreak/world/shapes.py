@@ -249,6 +249,11 @@ class ShapeTable:
       size_class: (S,) int32 index into ``class_names`` (-1: none).
       features: optional narrow-phase features (face normals, edges); None when the scene
         has no polyhedron-polyhedron contact.
+      n_vertices: (S,) int32 vertex count of each shape (padding vertices are masked).
+      vertex_bucket: (S,) int32 bucket of each shape, and bucket_vertices: one (S, V_b, 3)
+        table per bucket (shape s is used only from its own bucket's table) — so that a
+        12-vertex fragment is not evaluated at a 578-vertex parent's cost; None when the
+        scene uses one padded table.
     """
 
     is_sphere: jax.Array
@@ -259,15 +264,30 @@ class ShapeTable:
     breakable: jax.Array
     size_class: jax.Array
     features: dict | None = None
+    n_vertices: jax.Array | None = None
+    vertex_bucket: jax.Array | None = None
+    bucket_vertices: tuple | None = None
 
     @property
     def n_shapes(self) -> int:
         return self.radius.shape[0]
 
 
+def vertex_buckets(templates: Sequence[ShapeTemplate], *, smallest: int = 16) -> tuple[int, ...]:
+    """Padded vertex counts of the buckets the shapes fall into: powers of two >= ``smallest``
+    (e.g. (16, 32, 64, 1024)); each shape goes to the smallest bucket that holds it."""
+    counts = [max(len(t.vertices), 1) for t in templates]
+    return tuple(sorted({max(smallest, 1 << (c - 1).bit_length()) for c in counts}))
+
+
+def _bucket_of(n: int, buckets) -> int:
+    return next(b for b, size in enumerate(buckets) if n <= size)
+
+
 def build_shape_table(templates: Sequence[ShapeTemplate], *, dtype="float32",
-                      class_names: Sequence[str] = ()) -> ShapeTable:
-    """Pad ``templates`` into a :class:`ShapeTable` of the given float dtype."""
+                      class_names: Sequence[str] = (), buckets: Sequence[int] | None = None) -> ShapeTable:
+    """Pad ``templates`` into a :class:`ShapeTable` of the given float dtype (with the
+    per-bucket vertex tables of ``buckets``, see :func:`vertex_buckets`, if given)."""
     if len(templates) == 0:
         raise ValueError("templates must contain at least one shape")
     dtype = jnp.dtype(dtype)
@@ -280,7 +300,13 @@ def build_shape_table(templates: Sequence[ShapeTemplate], *, dtype="float32",
     for t in templates:
         if t.size_class is not None and t.size_class not in index:
             raise ValueError(f"shape {t.name!r} has size_class {t.size_class!r}, not in class_names {list(class_names)}")
+    n_vertices = np.array([max(len(t.vertices), 1) for t in templates], np.int32)
+    bucket_of = bucket_tables = None
+    if buckets:
+        bucket_of = jnp.asarray([_bucket_of(n, buckets) for n in n_vertices], jnp.int32)
+        bucket_tables = tuple(jnp.asarray(verts[:, :min(size, n_vert)], dtype) for size in buckets)
     return ShapeTable(
+        n_vertices=jnp.asarray(n_vertices), vertex_bucket=bucket_of, bucket_vertices=bucket_tables,
         is_sphere=jnp.asarray([t.is_sphere for t in templates]),
         radius=jnp.asarray([t.radius for t in templates], dtype),
         volume=jnp.asarray([t.volume for t in templates], dtype),

@@ -16,7 +16,8 @@ import numpy as np
 
 from jaxbreak.core import quaternion as quat
 
-__all__ = ["ParticleState", "make_state", "random_orientations"]
+__all__ = ["ParticleState", "make_state", "random_orientations", "resize_state", "live_extent", "capacity_bucket",
+           "SLOT_FIELDS"]
 
 
 @jax.tree_util.register_dataclass
@@ -42,6 +43,8 @@ class ParticleState:
       wall_spring: (C, W, 3) tangential spring per particle-wall pair [m].
       step: () int32;  time: () [s];  errors: () int32 sticky :class:`ErrorCode` bits.
       breakage_events: () int32 number of particle replacements so far.
+      slots_needed: () int32 the most slots breakage has asked for when it ran out of free
+        slots (0: never); the runner grows the capacity to fit it and re-runs the chunk.
     """
 
     position: jax.Array
@@ -65,6 +68,7 @@ class ParticleState:
     time: jax.Array
     errors: jax.Array
     breakage_events: jax.Array
+    slots_needed: jax.Array
 
     @property
     def capacity(self) -> int:
@@ -165,10 +169,68 @@ def make_state(*, capacity: int, shapes, densities: Sequence[float], position, s
         key=keys,
         wall_spring=jnp.zeros((capacity, max(int(n_walls), 0), 3), f),
         step=jnp.zeros((), jnp.int32), time=jnp.zeros((), f), errors=jnp.zeros((), jnp.int32),
-        breakage_events=jnp.zeros((), jnp.int32),
+        breakage_events=jnp.zeros((), jnp.int32), slots_needed=jnp.zeros((), jnp.int32),
     )
 
 
 def random_orientations(n: int, seed: int = 0) -> np.ndarray:
     """(n, 4) uniform random unit quaternions (host)."""
     return quat.random_np(np.random.default_rng(seed), n)
+
+
+# ------------------------------------------------------------------------------ capacity
+
+#: Per-slot fields (leading axis: the slot; after a batch axis under vmap); the others
+#: (step, time, errors, breakage_events, slots_needed) are per state.
+SLOT_FIELDS = ("position", "velocity", "orientation", "angular_velocity", "mass", "inertia", "shape_id",
+               "material_id", "alive", "level", "cf_prev2", "cf_prev1", "max_cf", "breakage_timer",
+               "compressive_force", "key", "wall_spring")
+
+#: What a dead slot holds (every stage masks dead slots, so only finiteness matters):
+#: unit mass and inertia, the identity orientation, zeros elsewhere.
+_DEAD = {"mass": 1.0, "inertia": 1.0, "orientation": (1.0, 0.0, 0.0, 0.0)}
+
+
+def capacity_bucket(n: int, *, minimum: int = 16) -> int:
+    """The size bucket for ``n`` slots: the next power of two >= max(n, minimum), so that a
+    growing scene compiles its step for only a few capacities."""
+    n = max(int(n), int(minimum), 1)
+    return 1 << (n - 1).bit_length()
+
+
+def live_extent(state: ParticleState) -> int:
+    """Host: one past the highest alive slot over a (possibly batched) state (0 if none)."""
+    alive = np.asarray(state.alive).reshape(-1, state.alive.shape[-1]).any(axis=0)
+    idx = np.flatnonzero(alive)
+    return int(idx[-1]) + 1 if idx.size else 0
+
+
+def resize_state(state: ParticleState, capacity: int) -> ParticleState:
+    """The same particles in ``capacity`` slots: dead slots appended, or dead slots cut from
+    the end (host; works on batched states, slot axis = the last-but-``k`` axis of each field).
+
+    Exact both ways: slots below ``capacity`` keep their values bit for bit, so a run on the
+    resized state equals the run on the original one (every stage masks dead slots, and
+    breakage fills the lowest free slots first).  Cutting an alive slot is a ValueError.
+    """
+    capacity = int(capacity)
+    C = state.capacity
+    if capacity < 1:
+        raise ValueError(f"capacity must be a positive integer, got {capacity!r}")
+    if capacity == C:
+        return state
+    if capacity < C and live_extent(state) > capacity:
+        raise ValueError(f"capacity {capacity} would cut alive particles (highest alive slot "
+                         f"{live_extent(state) - 1})")
+    batch = state.position.ndim - 2
+    changes = {}
+    for name in SLOT_FIELDS:
+        x = getattr(state, name)
+        if capacity < C:
+            changes[name] = x[(slice(None),) * batch + (slice(0, capacity),)]
+            continue
+        shape = x.shape[:batch] + (capacity - C,) + x.shape[batch + 1:]
+        fill = _DEAD.get(name, 0)
+        pad = jnp.broadcast_to(jnp.asarray(fill, x.dtype), shape)
+        changes[name] = jnp.concatenate([x, pad], axis=batch)
+    return state.replace(**changes)

@@ -8,19 +8,17 @@ the build is deterministic, so there is no tolerance to choose.
 import inspect
 import os
 
-import jax
 import numpy as np
 import pytest
 
 from jaxbreak.breakage import cache as C
 from jaxbreak.breakage.library import build_library, to_device_tables
 from jaxbreak.breakage.library_file import save_library
-from jaxbreak.cli import compile_cache as CC
 from jaxbreak.world.shapes import sphere, uv_sphere
 
 CLASSES = ("25-40", "10-25", "0-10")
 RHO = 1455.0  # sinter [kg/m^3]
-ENV = ("JAXBREAK_CACHE", "JAXBREAK_CACHE_DIR", "JAXBREAK_COMPILE_CACHE_DIR", "XDG_CACHE_HOME")
+ENV = ("JAXBREAK_CACHE", "JAXBREAK_CACHE_DIR", "JAXBREAK_COMPILE_CACHE", "JAXBREAK_COMPILE_CACHE_DIR", "XDG_CACHE_HOME")
 
 
 @pytest.fixture(autouse=True)
@@ -306,47 +304,47 @@ def test_a_folder_path_that_is_a_file_still_gives_a_correct_library(parent, tmp_
 # --------------------------------------------------------------------------- the XLA compilation cache
 
 
-@pytest.fixture
-def restore_jax_cache_config():
-    names = ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs")
-    old = {n: getattr(jax.config, n) for n in names}
-    yield
-    for n, v in old.items():
-        jax.config.update(n, v)
+def _enable_in_subprocess(env_changes, tmp_path):
+    """Run enable_compilation_cache() in a fresh interpreter (JAX's persistent cache is
+    process-global: enabling it here would change every later compile of the suite).
+    Returns (returned folder, jax_compilation_cache_dir, min compile time) as strings."""
+    import json
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k not in ENV + ("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS",
+                                                                  "JAX_COMPILATION_CACHE_DIR")}
+    env.update(HOME=str(tmp_path / "home"), **env_changes)
+    code = ("import json, jax; from jaxbreak.cli import compile_cache as CC; before = jax.config.jax_compilation_cache_dir;"
+            "r = CC.enable_compilation_cache(); print(json.dumps([r, before, jax.config.jax_compilation_cache_dir,"
+            " jax.config.jax_persistent_cache_min_compile_time_secs]))")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def test_compilation_cache_folder_from_env(tmp_path, monkeypatch, restore_jax_cache_config):
-    monkeypatch.delenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", raising=False)
+def test_compilation_cache_folder_from_env(tmp_path):
     folder = tmp_path / "xla"
-    monkeypatch.setenv("JAXBREAK_COMPILE_CACHE_DIR", str(folder))
-    assert CC.enable_compilation_cache() == str(folder)
-    assert folder.is_dir()
-    assert jax.config.jax_compilation_cache_dir == str(folder)
-    assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.5
+    r, _, configured, min_time = _enable_in_subprocess({"JAXBREAK_COMPILE_CACHE_DIR": str(folder)}, tmp_path)
+    assert r == str(folder) == configured and folder.is_dir()
+    assert min_time == 0.5
 
 
-def test_compilation_cache_default_folder(tmp_path, monkeypatch, restore_jax_cache_config):
-    jax.config.update("jax_compilation_cache_dir", None)
-    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+def test_compilation_cache_default_folder(tmp_path):
     expected = str(tmp_path / "xdg" / "jaxbreak" / "xla")
-    assert CC.enable_compilation_cache() == expected
-    assert jax.config.jax_compilation_cache_dir == expected
+    r, _, configured, _ = _enable_in_subprocess({"XDG_CACHE_HOME": str(tmp_path / "xdg")}, tmp_path)
+    assert r == expected == configured
 
 
-@pytest.mark.parametrize("value", ["0", "off"])
-def test_compilation_cache_switched_off(tmp_path, monkeypatch, restore_jax_cache_config, value):
-    before = jax.config.jax_compilation_cache_dir
-    monkeypatch.setenv("JAXBREAK_CACHE", value)
-    monkeypatch.setenv("JAXBREAK_COMPILE_CACHE_DIR", str(tmp_path / "xla"))
-    assert CC.enable_compilation_cache() is None
-    assert jax.config.jax_compilation_cache_dir == before
+@pytest.mark.parametrize("env", [{"JAXBREAK_CACHE": "0"}, {"JAXBREAK_CACHE": "off"}, {"JAXBREAK_COMPILE_CACHE": "0"}])
+def test_compilation_cache_switched_off(tmp_path, env):
+    r, before, configured, _ = _enable_in_subprocess({**env, "JAXBREAK_COMPILE_CACHE_DIR": str(tmp_path / "xla")},
+                                                     tmp_path)
+    assert r is None and configured == before
     assert not (tmp_path / "xla").exists()
 
 
-def test_compilation_cache_unmakeable_folder_is_skipped(tmp_path, monkeypatch, restore_jax_cache_config):
-    before = jax.config.jax_compilation_cache_dir
+def test_compilation_cache_unmakeable_folder_is_skipped(tmp_path):
     blocker = tmp_path / "a_file"
     blocker.write_bytes(b"x")
-    monkeypatch.setenv("JAXBREAK_COMPILE_CACHE_DIR", str(blocker / "xla"))
-    assert CC.enable_compilation_cache() is None
-    assert jax.config.jax_compilation_cache_dir == before
+    r, before, configured, _ = _enable_in_subprocess({"JAXBREAK_COMPILE_CACHE_DIR": str(blocker / "xla")}, tmp_path)
+    assert r is None and configured == before

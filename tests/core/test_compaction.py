@@ -94,7 +94,7 @@ def test_walls_only_scene_selects_entries_every_step():
     ref = simulate(scene, state, 6000, chunk_steps=2000, wall_capacity=None)
     assert ref.config.wall_capacity is None
     small = simulate(scene, state, 6000, chunk_steps=2000, wall_capacity=1)
-    assert small.reallocations >= 2 and small.config.wall_capacity > 1
+    assert small.reallocations >= 1 and small.config.wall_capacity > 1   # grown (to the need at once)
     for run in (small, simulate(scene, state, 6000, chunk_steps=2000)):
         _assert_same_motion(run, ref)
 

@@ -1,0 +1,180 @@
+"""Breakage scenes at the cost of their live particles (capacity on demand, dead slots,
+vertex buckets, caches): per-step costs and end-to-end times of the scene commands.
+
+    python benchmarks/bench_capacity.py [--skip-e2e] [--shatter-timeout 900]
+
+(a) cost per step of the same live particles with 1x and 20x spare slots: the growing
+    runner's window (capacity "auto" or a fixed capacity) against computing every slot
+    (capacity=None, the behaviour before);
+(b) cost per step of a state full of fragments with the plane stage per vertex bucket
+    against one table padded to the parent's vertex count;
+(c) end-to-end wall times of ``python -m jaxbreak impact25`` (defaults; ``--replicates 40``)
+    and ``shatter`` (defaults), cold (empty pattern and compilation caches) and warm,
+    with the ``patterns_s`` / ``compile_s`` / ``run_s`` split each command reports.
+Writes the section ``capacity`` of docs/benchmarks.md and benchmarks/capacity_results.json.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from _common import machine, median_time, write_section  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from jaxbreak.observables import default_record  # noqa: E402
+from jaxbreak.runner import run_steps, simulate  # noqa: E402
+from jaxbreak.scenes.impact25 import ImpactOptions, impact_scene  # noqa: E402
+from jaxbreak.world.shapes import build_shape_table  # noqa: E402
+from jaxbreak.world.state import random_orientations, resize_state  # noqa: E402
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def _impact_state(scene, n, capacity, velocity=10.0, seed=0):
+    r = scene.shapes[0].radius
+    side = math.ceil(math.sqrt(n))
+    ij = np.array([(i, j) for i in range(side) for j in range(side)][:n], float) * 0.07
+    pos = np.column_stack([ij, np.full(n, r + 1e-3)])
+    return scene.make_state(capacity=capacity, position=pos, velocity=[0, 0, -velocity],
+                            orientation=random_orientations(n, seed), seed=seed)
+
+
+def per_step(cfg, params, state, steps=50):
+    fn = lambda: run_steps(cfg, params, state, steps, record=default_record)
+    first, med = median_time(fn, repeats=3)
+    return med / steps
+
+
+def part_a(resolution=8, n=25):
+    scene, _, _ = impact_scene(ImpactOptions(resolution=resolution, n_particles=n))
+    params = scene.params()
+    tight = _impact_state(scene, n, 32)
+    spare = resize_state(tight, 20 * 32)
+    rows = []
+    for label, state, cap in (("window, 1x (32 slots)", tight, "auto"), ("window, 20x spare (640 slots, fixed)",
+                                                                          spare, 640),
+                              ("every slot, 20x spare (capacity=None)", spare, None)):
+        # the runner decides the window and the wall lists; time the step it runs
+        res = simulate(scene, state, 2, capacity=cap, initial_capacity=32, chunk_steps=2)
+        cfg = res.config
+        window = resize_state(state, 32) if cap is not None else state
+        rows.append((label, per_step(cfg, params, window)))
+    return rows
+
+
+def part_b(resolution=18, n=25):
+    scene, _, _ = impact_scene(ImpactOptions(resolution=resolution, n_particles=n))
+    state = _impact_state(scene, n, n, velocity=14.0)
+    res = simulate(scene, state, 1000, chunk_steps=250)      # breaks: a plate covered with fragments
+    frag = res.state
+    cfg, params = res.config, scene.params()
+    padded_cfg = dataclasses.replace(cfg, vertex_buckets=None, wall_capacity=max(cfg.wall_capacity)
+                                     * len(cfg.wall_capacity))
+    padded_params = dataclasses.replace(params, shapes=build_shape_table(scene.shapes, dtype=scene.dtype,
+                                                                         class_names=scene.class_names))
+    bucketed = per_step(cfg, params, frag)
+    padded = per_step(padded_cfg, padded_params, frag)
+    return {"alive": int(frag.alive.sum()), "capacity": frag.capacity, "buckets": list(cfg.vertex_buckets),
+            "bucketed_ms": bucketed * 1e3, "padded_ms": padded * 1e3}
+
+
+def _command(args, env, timeout):
+    t0 = time.perf_counter()
+    try:
+        out = subprocess.run([sys.executable, "-m", "jaxbreak", *args, "--json"], capture_output=True, text=True,
+                             env=env, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return {"wall_s": time.perf_counter() - t0, "timeout": True}
+    wall = time.perf_counter() - t0
+    if out.returncode:
+        return {"wall_s": wall, "error": out.stderr.strip().splitlines()[-1:]}
+    text = out.stdout
+    summary = json.loads(text[text.index("{"):])
+    keep = ("patterns_s", "compile_s", "run_s", "capacity", "initial_capacity", "capacity_reallocations",
+            "n_breakage_events", "fines_mass_fraction_mean", "mass_relative_change_max", "n_final", "psd",
+            "mass_initial_kg", "mass_final_kg")
+    return {"wall_s": wall, **{k: summary[k] for k in keep if k in summary}}
+
+
+def part_c(shatter_timeout):
+    rows = {}
+    cache = tempfile.mkdtemp(prefix="jaxbreak-bench-cache-")
+    env = dict(os.environ, JAXBREAK_CACHE_DIR=os.path.join(cache, "p"), JAXBREAK_COMPILE_CACHE_DIR=os.path.join(cache, "x"))
+    out = tempfile.mkdtemp(prefix="jaxbreak-bench-out-")
+    for name, args, timeout in (("impact25", ["impact25"], 600), ("impact25 --replicates 40", ["impact25", "--replicates",
+                                                                                                 "40"], 900),
+                                ("shatter", ["shatter", "--out", os.path.join(out, "s.h5"), "--png",
+                                             os.path.join(out, "s.png")], shatter_timeout)):
+        for temp in ("cold", "warm"):
+            if name == "shatter" and temp == "warm" and rows.get(("shatter", "cold"), {}).get("timeout"):
+                continue
+            if temp == "cold" and name != "impact25 --replicates 40":
+                import shutil
+                shutil.rmtree(cache, ignore_errors=True)
+            rows[(name, temp)] = _command(args, env, timeout)
+            print(name, temp, rows[(name, temp)], flush=True)
+    return rows
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--skip-e2e", action="store_true")
+    ap.add_argument("--shatter-timeout", type=float, default=900)
+    args = ap.parse_args()
+    a = part_a()
+    print("a", a, flush=True)
+    b = part_b()
+    print("b", b, flush=True)
+    c = {} if args.skip_e2e else part_c(args.shatter_timeout)
+    with open(os.path.join(HERE, "capacity_results.json"), "w") as fh:
+        json.dump({"machine": machine(), "a": a, "b": b, "c": {f"{k[0]} ({k[1]})": v for k, v in c.items()}}, fh,
+                  indent=1, default=str)
+    base = a[0][1]
+    lines = [
+        "## Breakage scenes at the cost of their live particles",
+        "",
+        f"`python benchmarks/bench_capacity.py` — one run, machine: {machine()}.",
+        "",
+        "**(a) Cost per step against spare capacity** (25 resolution-8 parents before the impact, walls + breakage):",
+        "",
+        "| run | ms per step | vs 1x window |",
+        "| --- | --- | --- |",
+    ]
+    lines += [f"| {label} | {t * 1e3:.3f} | {t / base:.2f}x |" for label, t in a]
+    lines += [
+        "",
+        f"**(b) Vertex buckets** — a plate covered with fragments ({b['alive']} alive particles, {b['capacity']} slots, "
+        f"buckets {b['buckets']} vertices): plane stage per bucket **{b['bucketed_ms']:.2f} ms** per step, one table "
+        f"padded to the parent **{b['padded_ms']:.2f} ms** ({b['padded_ms'] / b['bucketed_ms']:.1f}x).",
+        "",
+    ]
+    if c:
+        lines += ["**(c) End to end** (wall seconds of the command, cold = empty pattern and XLA caches):", "",
+                  "| command | cache | wall s | patterns s | compile s | run s | slots (first → final) | events |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+        for (name, temp), r in c.items():
+            if r.get("timeout"):
+                lines.append(f"| `{name}` | {temp} | > {r['wall_s']:.0f} (stopped) | | | | | |")
+                continue
+            if r.get("error"):
+                lines.append(f"| `{name}` | {temp} | {r['wall_s']:.1f} (error: {r['error']}) | | | | | |")
+                continue
+            f = lambda k: f"{r[k]:.1f}" if isinstance(r.get(k), (int, float)) else ""
+            lines.append(f"| `{name}` | {temp} | {r['wall_s']:.1f} | {f('patterns_s')} | {f('compile_s')} | "
+                         f"{f('run_s')} | {r.get('initial_capacity', '')} → {r.get('capacity', '')} | "
+                         f"{r.get('n_breakage_events', '')} |")
+    write_section("capacity", "\n".join(lines))
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
