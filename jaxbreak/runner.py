@@ -10,6 +10,7 @@ The step itself is :func:`jaxbreak.step.make_step`.
 """
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
 import math
@@ -92,7 +93,17 @@ def run_steps(cfg: StepConfig, params: SceneParams, state: ParticleState, n_step
     return _compiled_chunk(cfg, int(n_steps), record)(params, state, pairs)
 
 
-_EXECUTABLES: dict = {}
+#: compiled chunks by static settings and argument shapes, least recently used first; kept
+#: small: every executable holds JIT code pages, and a long session of many scenes would
+#: otherwise accumulate them
+_EXECUTABLES: "collections.OrderedDict" = collections.OrderedDict()
+_MAX_EXECUTABLES = 12
+
+
+def clear_compiled() -> None:
+    """Drop the runner's compiled chunks (they are rebuilt on demand)."""
+    _EXECUTABLES.clear()
+    _compiled_chunk.cache_clear()
 
 
 def _executable(cfg, n, record, batched, args, timings):
@@ -105,9 +116,11 @@ def _executable(cfg, n, record, batched, args, timings):
         t0 = time.perf_counter()
         exe = _compiled_chunk(cfg, n, record, batched).lower(*args).compile()
         timings["compile_s"] = timings.get("compile_s", 0.0) + time.perf_counter() - t0
-        if len(_EXECUTABLES) > 256:
-            _EXECUTABLES.clear()
+        while len(_EXECUTABLES) >= _MAX_EXECUTABLES:
+            _EXECUTABLES.popitem(last=False)
         _EXECUTABLES[key] = exe
+    else:
+        _EXECUTABLES.move_to_end(key)
     return exe
 
 

@@ -31,3 +31,15 @@ jax.config.update("jax_numpy_dtype_promotion", "strict")
 def dtype(request):
     """Parametrise a test over both floating point precisions."""
     return request.param
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Free the compiled programs of each test module when it ends: a session of hundreds of
+    compiled steps otherwise keeps all their JIT code mapped (tests share compiled functions
+    within a module, rarely across modules)."""
+    yield
+    from jaxbreak.runner import clear_compiled
+
+    clear_compiled()
+    jax.clear_caches()
