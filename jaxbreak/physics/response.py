@@ -14,8 +14,9 @@ contact point minus A's [m/s], ``w_rel`` = ω_B − ω_A [rad/s].  The returned 
 
 Tangential friction: an incremental spring ξ (the contact's history) integrated from the
 tangential slip, rotated into the current tangent plane every step, capped by Coulomb
-(|F_t| <= μ F_n, the spring is shortened to the cap so it does not store energy while
-sliding).  Rolling friction: constant torque μ_r R* F_n opposing the relative rolling
+(|F_t| <= μ max(F_n, 0)).  Stick or slip is decided by the spring's elastic force alone:
+in slip the spring is shortened so that k_t |ξ| = μ max(F_n, 0) and the force is that
+Coulomb force (no damper); in stick the force is −k_t ξ − c_t v_t, limited to the cone.  Rolling friction: constant torque μ_r R* F_n opposing the relative rolling
 rotation, limited so it can at most stop (never reverse) the rotation within one step.
 """
 from __future__ import annotations
@@ -96,20 +97,39 @@ def contact_forces(law: ContactLaw, p: ContactParams, depth, normal, v_rel, w_re
         proj_len, proj_ok = _safe_norm(proj, 1e-30)
         xi = jnp.where(proj_ok[..., None], proj * (old_len / jnp.where(proj_ok, proj_len, 1))[..., None], 0)
         xi = xi + vt * dt
-        ft = -kt[..., None] * xi - ct[..., None] * vt
+        # Coulomb: the friction force can only be as large as mu times the *compressive*
+        # normal force.  A Hooke dashpot that may pull gives F_n < 0 at the end of a contact;
+        # a signed cap mu*F_n would then be negative and flip the force to act along the slip.
+        cap = p.friction * jnp.maximum(fn, 0)
+        # Stick or slip is decided by the elastic (spring) part alone, as in LIGGGHTS'
+        # tangential_history model (damping added only while not sliding): the damper models the
+        # dissipation of micro-slip *within* the stick regime and has no place in gross
+        # sliding, where the force is the Coulomb force and nothing else.
+        #  - slip (k_t |xi| > cap): the spring is shortened so that its elastic force alone
+        #    equals the Coulomb force, xi = -F_t/k_t with |F_t| = cap, and F_t has no damper.
+        #    (Storing xi = -(F_t + c_t v_t)/k_t instead, as before, let the spring absorb
+        #    the damper force: with c_t v_t > cap the stored spring pointed against the slip
+        #    and the next step's trial force fell inside the cone, so a sliding contact
+        #    counted as sticking and the friction impulse fell short of mu x the normal
+        #    impulse: 0.55 of it at e = 0.3.)
+        #  - stick: F_t = -k_t xi - c_t v_t, the spring unchanged (its elastic force is inside
+        #    the cone already); the damper may not push the total past the cone either, so
+        #    the total is limited to the cap without touching the stored spring.
+        fe = -kt[..., None] * xi
+        fe_len, fe_ok = _safe_norm(fe, 1e-30)
+        slipping = fe_len > cap
+        shrink = jnp.where(slipping & fe_ok, cap / jnp.where(fe_ok, fe_len, 1), 1)
+        xi = xi * shrink[..., None]
+        ft = jnp.where(slipping[..., None], fe * shrink[..., None], fe - ct[..., None] * vt)
         ft_len, ft_ok = _safe_norm(ft, 1e-30)
-        cap = p.friction * fn
-        slipping = ft_len > cap
-        scale = jnp.where(slipping & ft_ok, cap / jnp.where(ft_ok, ft_len, 1), 1)
-        ft = ft * scale[..., None]
-        # While sliding, the spring holds just the Coulomb force (no stored extra energy).
-        xi = jnp.where(slipping[..., None], -(ft + ct[..., None] * vt) / jnp.where(kt > 0, kt, 1)[..., None], xi)
+        over = ft_ok & (ft_len > cap)
+        ft = ft * jnp.where(over, cap / jnp.where(ft_ok, ft_len, 1), 1)[..., None]
         new_spring = jnp.where(touching[..., None], xi, 0)
         force = force + jnp.where(touching[..., None], ft, 0)
     torque = jnp.zeros_like(force)
     if law.rolling:
         w_len, w_ok = _safe_norm(w_rel, 1e-12)
-        mag = p.rolling_friction * r_eff * fn
+        mag = p.rolling_friction * r_eff * jnp.maximum(fn, 0)   # a pulling F_n resists nothing
         # Never reverse the rotation within one step: |τ| dt <= I_eff |ω|, I_eff ~ m* r*²·(2/5).
         mag = jnp.minimum(mag, 0.4 * m_eff * r_eff * r_eff * w_len / dt)
         torque = -jnp.where(w_ok[..., None], w_rel / jnp.where(w_ok, w_len, 1)[..., None], 0) * mag[..., None]
