@@ -12,9 +12,11 @@ from any module (see ``docs/architecture.md``); the built-in ones are:
   damping ratio from the restitution, ζ = −ln e / √(ln² e + π²), is exact when the dashpot
   may pull at the end of a contact (``tension=True``, LIGGGHTS' default); with
   ``tension=False`` the force is clamped at zero and ζ re-solved so that a binary collision
-  still has restitution e.  ``k_t = ratio k_n``.
+  still has restitution e.  ``k_t = ratio k_n``, ``c_t = f 2ζ√(k_t m*)`` (f the pair's
+  ``tangential_damping``, default 1).
 * ``"hertz"`` (Hertz-Mindlin with Tsuji damping): ``k_n = 4/3 E* √(R* δ)`` (F = 2/3 S_n δ,
-  S_n = 2E*√(R*δ)), ``k_t = S_t = 8 G* √(R* δ)``, damping ``2√(5/6) β √(S m*)`` with β solved
+  S_n = 2E*√(R*δ)), ``k_t = S_t = 8 G* √(R* δ)``, damping ``2√(5/6) β √(S m*)`` (tangential:
+  times the pair's ``tangential_damping`` f, default 1) with β solved
   so that the collision has restitution e exactly.  The normal force never pulls.
 
 Conventions: ``delta`` > 0 is the overlap [m], ``approach_speed`` = δ̇ [m/s], ``m_eff`` and
@@ -217,7 +219,7 @@ def _hooke_normal(p, delta, approach_speed, m_eff, r_eff, tension: bool):
     if not tension:
         fn = jnp.maximum(fn, 0)
     kt = p.tangential_ratio * kn
-    ct = 2 * zeta * jnp.sqrt(kt * m_eff)
+    ct = p.tangential_damping * 2 * zeta * jnp.sqrt(kt * m_eff)
     return fn, kt, ct
 
 
@@ -227,7 +229,7 @@ def _hertz_normal(p, delta, approach_speed, m_eff, r_eff, tension: bool):
     st = 8 * p.shear_eff * root
     gamma = 2 * jnp.sqrt(5.0 / 6.0) * p.damping
     fn = 2.0 / 3.0 * sn * delta + gamma * jnp.sqrt(sn * m_eff) * approach_speed
-    return jnp.maximum(fn, 0), st, gamma * jnp.sqrt(st * m_eff)
+    return jnp.maximum(fn, 0), st, p.tangential_damping * gamma * jnp.sqrt(st * m_eff)
 
 
 def _hooke_critical(pl: PairLimits) -> float:

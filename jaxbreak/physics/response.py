@@ -44,6 +44,7 @@ class ContactParams:
     rolling_friction: jax.Array
     stiffness: jax.Array
     tangential_ratio: jax.Array
+    tangential_damping: jax.Array
     damping: jax.Array
     youngs_eff: jax.Array
     shear_eff: jax.Array

@@ -32,32 +32,59 @@ import numpy as np
 from jaxbreak.physics.laws import get_law
 
 __all__ = [
-    "Material", "Interaction", "PairTable", "build_pair_table",
-    "hooke_stiffness_from_material", "SINTER", "STEEL", "SINTER_CONVEYING", "CONVEYOR_BELT",
+    "Material", "Interaction", "PairTable", "build_pair_table", "rigid", "RIGID",
+    "hooke_stiffness_from_material", "effective_youngs_modulus", "effective_shear_modulus", "SINTER", "STEEL", "SINTER_CONVEYING", "CONVEYOR_BELT",
     "STEEL_CONVEYING", "FLOWSCAPE", "SHATTER_INTERACTIONS", "CONVEYING_INTERACTIONS",
 ]
 
 
 @dataclasses.dataclass(frozen=True)
 class Material:
-    """A solid material (SI units)."""
+    """A solid material (SI units).
+
+    Give the shear modulus G directly, or Young's modulus E with
+    :meth:`from_youngs_modulus` (G = E / (2 (1 + ν)) derived).  ``shear_modulus=inf`` is a
+    **rigid** material (:func:`rigid`): it does not deform, so in a contact the effective
+    moduli are the other body's alone (1/E* = (1 − ν²)/E of the particle).  Walls may be
+    rigid; two rigid bodies cannot touch (their contact has no stiffness).
+    """
 
     name: str
     density: float           # kg/m^3
     poisson_ratio: float     # -
-    shear_modulus: float     # Pa
+    shear_modulus: float     # Pa (inf: rigid)
 
     def __post_init__(self):
         if not (np.isfinite(self.density) and self.density > 0):
             raise ValueError(f"density of material {self.name!r} must be > 0 kg/m^3, got {self.density!r}")
         if not (-1.0 < self.poisson_ratio <= 0.5):
             raise ValueError(f"poisson_ratio of material {self.name!r} must be in (-1, 0.5], got {self.poisson_ratio!r}")
-        if not (np.isfinite(self.shear_modulus) and self.shear_modulus > 0):
-            raise ValueError(f"shear_modulus of material {self.name!r} must be > 0 Pa, got {self.shear_modulus!r}")
+        if isinstance(self.shear_modulus, bool) or not (self.shear_modulus > 0):   # NaN fails too
+            raise ValueError(f"shear_modulus of material {self.name!r} must be > 0 Pa (inf: rigid), "
+                             f"got {self.shear_modulus!r}")
+
+    @classmethod
+    def from_youngs_modulus(cls, name: str, density: float, poisson_ratio: float, youngs_modulus: float):
+        """The material of Young's modulus E [Pa] and Poisson's ratio ν: G = E / (2 (1 + ν))."""
+        if isinstance(youngs_modulus, bool) or not (youngs_modulus > 0):
+            raise ValueError(f"youngs_modulus of material {name!r} must be > 0 Pa (inf: rigid), got {youngs_modulus!r}")
+        if not (-1.0 < poisson_ratio <= 0.5):
+            raise ValueError(f"poisson_ratio of material {name!r} must be in (-1, 0.5], got {poisson_ratio!r}")
+        return cls(name, density, poisson_ratio, float(youngs_modulus) / (2.0 * (1.0 + poisson_ratio)))
 
     @property
     def youngs_modulus(self) -> float:
         return 2.0 * self.shear_modulus * (1.0 + self.poisson_ratio)
+
+    @property
+    def is_rigid(self) -> bool:
+        return math.isinf(self.shear_modulus)
+
+
+def rigid(name: str = "rigid", density: float = 7850.0, poisson_ratio: float = 0.3) -> Material:
+    """A material that does not deform (a wall's: the contact's effective moduli are then the
+    particle's alone).  Its density and Poisson's ratio enter nothing but are kept valid."""
+    return Material(name, density, poisson_ratio, math.inf)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,6 +97,10 @@ class Interaction:
       rolling_friction: rolling friction coefficient >= 0 (constant-torque model).
       stiffness: Hooke normal stiffness [N/m]; None -> must be given by the scene.
       tangential_stiffness_ratio: Hooke k_t / k_n (default 2/7).
+      tangential_damping: the tangential dashpot as a fraction of the one the normal damping
+        gives (Hooke c_t = f·2ζ√(k_t m*), Hertz-Mindlin c_t = f·2√(5/6)β√(S_t m*)): 1 (the
+        default) is LIGGGHTS' choice, 0 no tangential damping.  It acts only while the
+        contact sticks (see :func:`jaxbreak.physics.response.contact_forces`).
     """
 
     restitution: float
@@ -77,6 +108,7 @@ class Interaction:
     rolling_friction: float = 0.0
     stiffness: float | None = None
     tangential_stiffness_ratio: float = 2.0 / 7.0
+    tangential_damping: float = 1.0
 
     def __post_init__(self):
         if not (0.0 < self.restitution <= 1.0):
@@ -89,6 +121,9 @@ class Interaction:
             raise ValueError(f"stiffness must be > 0 N/m, got {self.stiffness!r}")
         if not (np.isfinite(self.tangential_stiffness_ratio) and self.tangential_stiffness_ratio >= 0):
             raise ValueError(f"tangential_stiffness_ratio must be >= 0, got {self.tangential_stiffness_ratio!r}")
+        if isinstance(self.tangential_damping, bool) or not (
+                np.isfinite(self.tangential_damping) and self.tangential_damping >= 0):
+            raise ValueError(f"tangential_damping must be a finite number >= 0, got {self.tangential_damping!r}")
 
 
 # Paper Table 1 / Table 2 (shatter test).
@@ -104,6 +139,8 @@ SINTER_CONVEYING = Material("sinter", 1908.0, 0.25, 10e6)
 STEEL_CONVEYING = Material("steel", 7850.0, 0.25, 21000e6)
 FLOWSCAPE = Material("flowscape", 1400.0, 0.5, 7600e6)
 CONVEYOR_BELT = Material("belt", 1400.0, 0.5, 7600e6)
+#: a wall that does not deform (effective moduli = the particle's alone)
+RIGID = rigid()
 CONVEYING_INTERACTIONS = {
     ("sinter", "sinter"): Interaction(0.75, 0.62, 0.5),
     ("sinter", "steel"): Interaction(0.43, 0.839, 0.5),
@@ -124,19 +161,29 @@ def hooke_stiffness_from_material(a: Material, b: Material | None, *, radius: fl
     return k * (15.0 * mass * velocity**2 / (16.0 * math.sqrt(radius) * e_star)) ** 0.2
 
 
+def _rigid_pair(a: Material, b: Material | None):
+    if a.is_rigid and (b is None or b.is_rigid):
+        other = "a rigid wall" if b is None else repr(b.name)
+        raise ValueError(f"material {a.name!r} and {other} are both rigid: their contact has no stiffness")
+
+
 def effective_youngs_modulus(a: Material, b: Material | None) -> float:
-    """1/E* = (1−ν_a²)/E_a + (1−ν_b²)/E_b (b None: rigid)."""
-    inv = (1 - a.poisson_ratio**2) / a.youngs_modulus
-    if b is not None:
-        inv += (1 - b.poisson_ratio**2) / b.youngs_modulus
+    """1/E* = (1−ν_a²)/E_a + (1−ν_b²)/E_b (b None or rigid: the term is 0, E* = E_a/(1−ν_a²))."""
+    _rigid_pair(a, b)
+    inv = 0.0
+    for m in (a, b):
+        if m is not None and not m.is_rigid:
+            inv += (1 - m.poisson_ratio**2) / m.youngs_modulus
     return 1.0 / inv
 
 
 def effective_shear_modulus(a: Material, b: Material | None) -> float:
-    """1/G* = 2(2−ν_a)(1+ν_a)/E_a + 2(2−ν_b)(1+ν_b)/E_b (Mindlin; b None: rigid)."""
-    inv = 2 * (2 - a.poisson_ratio) * (1 + a.poisson_ratio) / a.youngs_modulus
-    if b is not None:
-        inv += 2 * (2 - b.poisson_ratio) * (1 + b.poisson_ratio) / b.youngs_modulus
+    """1/G* = 2(2−ν_a)(1+ν_a)/E_a + 2(2−ν_b)(1+ν_b)/E_b (Mindlin; b None or rigid: the term is 0)."""
+    _rigid_pair(a, b)
+    inv = 0.0
+    for m in (a, b):
+        if m is not None and not m.is_rigid:
+            inv += 2 * (2 - m.poisson_ratio) * (1 + m.poisson_ratio) / m.youngs_modulus
     return 1.0 / inv
 
 
@@ -158,6 +205,7 @@ class PairTable:
     rolling_friction: jax.Array
     stiffness: jax.Array
     tangential_ratio: jax.Array
+    tangential_damping: jax.Array
     damping: jax.Array
     youngs_eff: jax.Array
     shear_eff: jax.Array
@@ -179,7 +227,8 @@ def build_pair_table(materials: Sequence[Material], interactions: Mapping[tuple[
         raise ValueError(f"material names must be unique, got {names}")
     n = len(materials)
     fields = {k: np.zeros((n, n)) for k in ("restitution", "friction", "rolling_friction", "stiffness",
-                                             "tangential_ratio", "damping", "youngs_eff", "shear_eff")}
+                                             "tangential_ratio", "tangential_damping", "damping", "youngs_eff",
+                                             "shear_eff")}
     for i, a in enumerate(materials):
         for j, b in enumerate(materials):
             inter = interactions.get((a.name, b.name)) or interactions.get((b.name, a.name))
@@ -193,6 +242,7 @@ def build_pair_table(materials: Sequence[Material], interactions: Mapping[tuple[
             fields["rolling_friction"][i, j] = inter.rolling_friction
             fields["stiffness"][i, j] = k if k is not None else 0.0
             fields["tangential_ratio"][i, j] = inter.tangential_stiffness_ratio
+            fields["tangential_damping"][i, j] = inter.tangential_damping
             fields["damping"][i, j] = spec.pair_damping(inter.restitution, tension)
             fields["youngs_eff"][i, j] = effective_youngs_modulus(a, b)
             fields["shear_eff"][i, j] = effective_shear_modulus(a, b)
