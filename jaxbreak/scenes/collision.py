@@ -35,7 +35,8 @@ from jaxbreak.world.scene import Effects, Scene
 from jaxbreak.world.shapes import sphere
 from jaxbreak.world.walls import plane
 
-__all__ = ["Impact", "run_impacts", "hertz_contact_time", "hertz_peak_force", "hertz_max_overlap"]
+__all__ = ["Impact", "run_impacts", "hertz_contact_time", "hertz_peak_force", "hertz_max_overlap",
+           "sliding_rebound", "mindlin_reference", "SLIP_FACTOR"]
 
 
 def _vec3(value, name):
@@ -196,7 +197,8 @@ def _stack(trees):
 
 
 def run_impacts(cases: Sequence[Impact], *, law: str = "hertz", tension: bool = True, stiffness=None,
-                steps_per_contact: int = 1000, duration_factor: float = 1.6, dtype: str = "float64"):
+                steps_per_contact: int = 1000, duration_factor: float = 1.6, dtype: str = "float64",
+                histories: bool = False):
     """Run every case (one vmapped batch per target kind); returns one dict per case.
 
     Args:
@@ -205,6 +207,8 @@ def run_impacts(cases: Sequence[Impact], *, law: str = "hertz", tension: bool = 
       steps_per_contact: steps in the shortest elastic contact of the batch.
       duration_factor: steps run = this x the longest elastic contact time (a damped contact
         lasts longer; ``complete`` tells whether every contact ended).
+      histories: also return each contact's ``overlap_history_m`` and
+        ``normal_force_history_N`` (max(F_n, 0)) step by step.
     """
     steps_per_contact = positive_int(steps_per_contact, "steps_per_contact")
     duration_factor = positive_number(duration_factor, "duration_factor")
@@ -241,11 +245,11 @@ def run_impacts(cases: Sequence[Impact], *, law: str = "hertz", tension: bool = 
             rec = _batched(cfg, n_steps, True)(_stack(params), _stack(states), _stack(pairs))
         rec = jax.tree_util.tree_map(np.asarray, rec)
         for b, i in enumerate(idx):
-            out[i] = _summarise(cases[i], {k: v[b] for k, v in rec.items()}, dt, n_steps)
+            out[i] = _summarise(cases[i], {k: v[b] for k, v in rec.items()}, dt, n_steps, histories)
     return out
 
 
-def _summarise(case: Impact, rec, dt, n_steps):
+def _summarise(case: Impact, rec, dt, n_steps, histories=False):
     nc, cf = rec["nc"], rec["cf"]
     v, w, x = rec["v"], rec["w"], rec["x"]
     z = np.array([0.0, 0.0, 1.0])
@@ -309,4 +313,86 @@ def _summarise(case: Impact, rec, dt, n_steps):
         friction_impulse_Ns=np.sum(np.where(on[:, None], ft, 0), axis=0) * dt,   # in the contact frame
         friction_along_slip_steps=int(np.sum(along)),
     )
+    if histories:
+        res.update(overlap_history_m=overlap[first:end], normal_force_history_N=cf[first:end])
     return res
+
+
+# ------------------------------------------------------------------------------ theory
+
+
+#: Δ(contact-point slip) per unit tangential impulse, times m*: 1 + m*R₁²/I₁ ... = 7/2 for
+#: solid spheres (I = 2/5 m R²), whatever their sizes and masses.
+SLIP_FACTOR = 3.5
+
+
+def sliding_rebound(theta_in):
+    """Rigid-body (Maw-Barber-Fawcett gross-sliding) normalised rebound of the contact point:
+    Θ₂ = Θ₁ − 7/2, with Θ = v_ct / (μ (1 + e) v_n) (valid for Θ₁ ≥ 7/2: sliding throughout)."""
+    return np.asarray(theta_in) - SLIP_FACTOR
+
+
+def mindlin_reference(case: Impact, *, steps: int = 40000):
+    """The continuum solution of the Hertz-Mindlin (no-slip) contact law for ``case`` (spins
+    about y, tangential motion along x): Hertz normal force with Tsuji damping, the
+    incremental tangential spring k_t = 8 G* √(R* δ) with the Coulomb cap μ max(F_n, 0)
+    (the elastic part decides stick or slip, the dashpot acts in stick), the lever arms of
+    the stages (R₁ − δ on a wall, whose contact plane is the wall's surface; R − δ/2 on each
+    sphere of a pair), integrated by the explicit midpoint rule with ``steps`` steps per
+    elastic contact time: an independent, much finer integration of the model's equations,
+    to which the DEM step must converge.
+
+    Returns ``(theta_out, normal_rebound, state_out)``: Θ = slip / (μ (1+e) v_n) (the slip
+    along x as :func:`run_impacts` reports it), and sphere 1's ``(v_x, ω_y)`` after."""
+    from jaxbreak.physics import laws
+
+    inter = case.interaction
+    e_star, g_star = case.youngs_eff, mat.effective_shear_modulus(case.material, case.target_material)
+    m_eff, r_eff, v_n = case.effective_mass, case.effective_radius, case.approach_speed
+    gamma = 2 * math.sqrt(5.0 / 6.0) * laws.hertz_damping_coefficient(inter.restitution)
+    mu, td = inter.friction, inter.tangential_damping
+    wall = case.target == "wall"
+    r1, m1 = case.radius, case.mass
+    i1 = 0.4 * m1 * r1 * r1
+    if wall:
+        r2, inv_m2, inv_i2 = 0.0, 0.0, 0.0
+    else:
+        r2 = 0.5 * case.target_diameter
+        inv_m2, inv_i2 = 1.0 / case.target_mass, 1.0 / (0.4 * case.target_mass * r2 * r2)
+    dt = hertz_contact_time(m_eff, r_eff, e_star, v_n) / steps
+
+    def slip(y):
+        d, _, a1, w1, a2, w2, _ = y
+        l1, l2 = (r1 - max(d, 0.0), 0.0) if wall else (r1 - 0.5 * max(d, 0.0), r2 - 0.5 * max(d, 0.0))
+        return (a1 - w1 * l1) - (a2 + w2 * l2), l1, l2
+
+    def rates(y, xi):
+        d, u = y[0], y[1]
+        s, l1, l2 = slip(y)
+        dd = max(d, 0.0)
+        sn = 2 * e_star * math.sqrt(r_eff * dd)
+        fn = max(2.0 / 3.0 * sn * dd + gamma * math.sqrt(sn * m_eff) * u, 0.0)
+        kt = 8 * g_star * math.sqrt(r_eff * dd)
+        cap = mu * fn
+        fe = -kt * xi
+        if abs(fe) > cap:
+            ft, xi = math.copysign(cap, fe), (-math.copysign(cap, fe) / kt if kt > 0 else 0.0)
+        else:
+            ft = max(-cap, min(cap, fe - td * gamma * math.sqrt(kt * m_eff) * s))
+        # d, u (approach), a1, ω1, a2, ω2 (x velocities, y spins), the spring's rate (= slip)
+        return np.array([u, -fn / m_eff, ft / m1, -l1 * ft / i1, -ft * inv_m2, -l2 * ft * inv_i2, s]), xi
+
+    y = np.array([0.0, v_n, case.velocity[0], case.spin[1],
+                  0.0 if wall else case.target_velocity[0], 0.0 if wall else case.target_spin[1], 0.0])
+    xi, t = 0.0, 0.0
+    while True:
+        k1, xi = rates(y, xi)
+        k2, _ = rates(y + 0.5 * dt * k1, xi + 0.5 * dt * k1[6])
+        xi = xi + dt * k2[6]
+        y = y + dt * k2
+        t += dt
+        if y[0] <= 0 and t > dt:
+            break
+    s_out = (y[2] - y[3] * r1) - (y[4] + y[5] * r2)
+    scale = mu * (1 + inter.restitution) * v_n
+    return s_out / scale, -y[1] / v_n, (y[2], y[3])
