@@ -85,3 +85,17 @@ def test_sphere_on_huge_sphere_rebounds_as_from_a_plane(law, tension):
         # normalised tangential rebound of the contact point and normal restitution
         assert big["slip_out"][0] / v_t == pytest.approx(wall["slip_out"][0] / v_t, abs=1e-3)
         assert big["normal_rebound"] == pytest.approx(wall["normal_rebound"], abs=1e-3)
+
+
+@pytest.mark.parametrize("make, word", [
+    (lambda: Impact(-0.01, GLASS, mat.Interaction(1.0, MU)), "diameter"),
+    (lambda: Impact(D, GLASS, mat.Interaction(1.0, MU), target="plane"), "target"),
+    (lambda: Impact(D, GLASS, mat.Interaction(1.0, MU), velocity=(0, 0, 1.0)), "velocity"),
+    (lambda: Impact(D, GLASS, mat.Interaction(1.0, MU), spin=(0, float("nan"), 0)), "spin"),
+    (lambda: Impact(D, GLASS, mat.Interaction(1.0, MU), target="sphere", target_diameter=0), "target_diameter"),
+    (lambda: run_impacts([Impact(D, GLASS, mat.Interaction(1.0, MU))], steps_per_contact=0), "steps_per_contact"),
+    (lambda: run_impacts([Impact(D, GLASS, mat.Interaction(1.0, MU))], duration_factor=-1), "duration_factor"),
+])
+def test_bad_impact_options_name_the_parameter(make, word):
+    with pytest.raises(ValueError, match=word):
+        make()
