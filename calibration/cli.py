@@ -218,6 +218,16 @@ def _human_force_law(res) -> str:
     return "\n".join(lines)
 
 
+def _check_outputs(args) -> None:
+    from jaxbreak.core.files import check_outputs
+
+    suffix = ".png" if args.command == "probabilities" else "_force_law.png"
+    outs = [("--out", args.out), ("--plot", _plot_path(args, suffix))]
+    if args.command == "force-law":
+        outs.append(("--impacts-out", getattr(args, "impacts_out", None)))
+    check_outputs(outs)
+
+
 def _run(args) -> tuple[dict, str]:
     from .force_law import calibrate_force_law
     from .probabilities import calibrate_probabilities
@@ -259,6 +269,11 @@ def main(argv=None) -> int:
         return 2
     except SystemExit as ex:  # --help
         return int(ex.code or 0)
+    try:
+        _check_outputs(args)   # every output path before any work
+    except ValueError as err:
+        print(f"{PROG}: error: {' '.join(str(err).split())}", file=sys.stderr)
+        return 1
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:

@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from jaxbreak.breakage.model import dumps_model_dict, load_model
-from jaxbreak.core.files import write_bytes_atomic
+from jaxbreak.core.files import check_outputs, write_bytes_atomic
 
 from .data import ImpactData, impact_data_from_arrays, read_existing_json, read_impacts_csv
 
@@ -348,6 +348,7 @@ def calibrate_force_law(data, *, out=None, plot=None, b: float | None = None) ->
         plot: PNG path or ``None``.
         b: fix the exponent (see :func:`fit_force_law`).
     """
+    check_outputs({"out": out, "plot": plot})   # before any work
     if not isinstance(data, ImpactData):
         data = read_impacts_csv(data)
     fit = fit_force_law(data.mass_kg, data.velocity_m_s, data.max_compressive_force_N, b=b)

@@ -293,6 +293,9 @@ def calibrate_force_law_simulated(*, out=None, plot=None, b: float | None = None
     from .data import impact_data_from_arrays, read_impacts_csv
     from .force_law import calibrate_force_law
 
+    from jaxbreak.core.files import check_outputs
+
+    check_outputs({"out": out, "plot": plot, "impacts_out": impacts_out})   # before simulating
     kw = dict(simulate_kwargs)
     lib_info = None
     if fragments is not None:

@@ -52,7 +52,7 @@ from typing import Any
 import numpy as np
 
 from jaxbreak.breakage.model import dumps_model_dict, load_model
-from jaxbreak.core.files import write_bytes_atomic
+from jaxbreak.core.files import check_outputs, write_bytes_atomic
 
 from .data import ILLUSTRATIVE_NOTE, ProbabilityData, read_existing_json, read_probability_csv
 
@@ -725,6 +725,7 @@ def calibrate_probabilities(
     """
     from .force_law import default_force_law
 
+    check_outputs({"out": out, "plot": plot})   # before any work
     if not isinstance(data, ProbabilityData):
         data = read_probability_csv(data)
     existing = read_existing_json(out)

@@ -10,7 +10,7 @@ import os
 import numpy as np
 
 from jaxbreak.breakage.library import LibraryShape, Pattern, PatternLibrary
-from jaxbreak.core.files import atomic_path
+from jaxbreak.core.files import atomic_hdf5
 from jaxbreak.world.shapes import ShapeTemplate
 
 __all__ = ["FORMAT_VERSION", "save_library", "load_library"]
@@ -31,53 +31,52 @@ def save_library(library: PatternLibrary, path) -> str:
     path = os.fspath(path)
     sh = library.shapes
     strs = h5py.string_dtype()
-    with atomic_path(path) as tmp:
-        with h5py.File(tmp, "w") as h5:
-            a = h5.attrs
-            a["format"] = _FORMAT_NAME
-            a["format_version"] = FORMAT_VERSION
-            a["units"] = "SI: m, kg, kg/m^3; size class labels in mm"
-            a["density"] = float(library.density)
-            a["size_classes"] = np.array(library.size_classes, dtype=object).astype(strs)
-            a["initial_class"] = library.initial_class
-            a["levels"] = int(library.levels)
-            a["seed"] = int(library.seed)
-            a["explosion_offset"] = float(library.explosion_offset)
-            a["parent_name"] = sh[0].name
-            g = h5.create_group("shapes")
-            g.create_dataset("name", data=np.array([s.name for s in sh], dtype=object), dtype=strs)
-            g.create_dataset("size_class", data=np.array([s.size_class for s in sh], dtype=object), dtype=strs)
-            g.create_dataset("class_index", data=np.array([s.class_index for s in sh], np.int32))
-            g.create_dataset("level", data=np.array([s.level for s in sh], np.int32))
-            g.create_dataset("parent", data=np.array([s.parent for s in sh], np.int32))
-            g.create_dataset("breakable", data=np.array([s.breakable for s in sh], bool))
-            g.create_dataset("is_sphere", data=np.array([s.template.is_sphere for s in sh], bool))
-            g.create_dataset("radius", data=np.array([s.template.radius for s in sh], np.float64))
-            g.create_dataset("volume", data=np.array([s.template.volume for s in sh], np.float64))
-            g.create_dataset("mass", data=np.array([library.density * s.template.volume for s in sh], np.float64))
-            g.create_dataset("inertia_per_density", data=np.stack([s.template.inertia_per_density for s in sh]))
-            g.create_dataset("frame_origin", data=np.stack([s.template.frame_origin for s in sh]))
-            g.create_dataset("frame_rotation", data=np.stack([s.template.frame_rotation for s in sh]))
-            nv = [len(s.template.vertices) for s in sh]
-            nt = [len(s.template.faces) for s in sh]
-            g.create_dataset("vertex_offset", data=np.concatenate([[0], np.cumsum(nv)]).astype(np.int64))
-            g.create_dataset("vertices", data=np.concatenate([s.template.vertices for s in sh]).reshape(-1, 3))
-            g.create_dataset("face_offset", data=np.concatenate([[0], np.cumsum(nt)]).astype(np.int64))
-            g.create_dataset("faces", data=np.concatenate([s.template.faces for s in sh]).reshape(-1, 3).astype(np.int64))
-            p = h5.create_group("patterns")
-            pats = library.patterns
-            p.create_dataset("parent", data=np.array([q.parent for q in pats], np.int32))
-            p.create_dataset("class_index", data=np.array([q.class_index for q in pats], np.int32))
-            p.create_dataset("size_class", data=np.array([library.size_classes[q.class_index] for q in pats], dtype=object), dtype=strs)
-            p.create_dataset("kind", data=np.array([q.kind for q in pats], dtype=object), dtype=strs)
-            p.create_dataset("n_seeds", data=np.array([q.n_seeds for q in pats], np.int64))
-            p.create_dataset("seed_ratio", data=np.array([q.seed_ratio for q in pats], np.float64))
-            nf = [q.n_fragments for q in pats]
-            p.create_dataset("fragment_offset", data=np.concatenate([[0], np.cumsum(nf)]).astype(np.int64))
-            p.create_dataset("fragment_shape", data=np.concatenate([q.fragments for q in pats] + [np.zeros(0, np.int64)]).astype(np.int64))
-            p.create_dataset("fragment_position", data=np.concatenate([q.translations for q in pats] + [np.zeros((0, 3))]))
-            p.create_dataset("fragment_rotation", data=np.concatenate([q.rotations for q in pats] + [np.zeros((0, 3, 3))]))
-            p.create_dataset("fragment_quaternion", data=np.concatenate([q.quaternions for q in pats] + [np.zeros((0, 4))]))
+    with atomic_hdf5(path) as h5:
+        a = h5.attrs
+        a["format"] = _FORMAT_NAME
+        a["format_version"] = FORMAT_VERSION
+        a["units"] = "SI: m, kg, kg/m^3; size class labels in mm"
+        a["density"] = float(library.density)
+        a["size_classes"] = np.array(library.size_classes, dtype=object).astype(strs)
+        a["initial_class"] = library.initial_class
+        a["levels"] = int(library.levels)
+        a["seed"] = int(library.seed)
+        a["explosion_offset"] = float(library.explosion_offset)
+        a["parent_name"] = sh[0].name
+        g = h5.create_group("shapes")
+        g.create_dataset("name", data=np.array([s.name for s in sh], dtype=object), dtype=strs)
+        g.create_dataset("size_class", data=np.array([s.size_class for s in sh], dtype=object), dtype=strs)
+        g.create_dataset("class_index", data=np.array([s.class_index for s in sh], np.int32))
+        g.create_dataset("level", data=np.array([s.level for s in sh], np.int32))
+        g.create_dataset("parent", data=np.array([s.parent for s in sh], np.int32))
+        g.create_dataset("breakable", data=np.array([s.breakable for s in sh], bool))
+        g.create_dataset("is_sphere", data=np.array([s.template.is_sphere for s in sh], bool))
+        g.create_dataset("radius", data=np.array([s.template.radius for s in sh], np.float64))
+        g.create_dataset("volume", data=np.array([s.template.volume for s in sh], np.float64))
+        g.create_dataset("mass", data=np.array([library.density * s.template.volume for s in sh], np.float64))
+        g.create_dataset("inertia_per_density", data=np.stack([s.template.inertia_per_density for s in sh]))
+        g.create_dataset("frame_origin", data=np.stack([s.template.frame_origin for s in sh]))
+        g.create_dataset("frame_rotation", data=np.stack([s.template.frame_rotation for s in sh]))
+        nv = [len(s.template.vertices) for s in sh]
+        nt = [len(s.template.faces) for s in sh]
+        g.create_dataset("vertex_offset", data=np.concatenate([[0], np.cumsum(nv)]).astype(np.int64))
+        g.create_dataset("vertices", data=np.concatenate([s.template.vertices for s in sh]).reshape(-1, 3))
+        g.create_dataset("face_offset", data=np.concatenate([[0], np.cumsum(nt)]).astype(np.int64))
+        g.create_dataset("faces", data=np.concatenate([s.template.faces for s in sh]).reshape(-1, 3).astype(np.int64))
+        p = h5.create_group("patterns")
+        pats = library.patterns
+        p.create_dataset("parent", data=np.array([q.parent for q in pats], np.int32))
+        p.create_dataset("class_index", data=np.array([q.class_index for q in pats], np.int32))
+        p.create_dataset("size_class", data=np.array([library.size_classes[q.class_index] for q in pats], dtype=object), dtype=strs)
+        p.create_dataset("kind", data=np.array([q.kind for q in pats], dtype=object), dtype=strs)
+        p.create_dataset("n_seeds", data=np.array([q.n_seeds for q in pats], np.int64))
+        p.create_dataset("seed_ratio", data=np.array([q.seed_ratio for q in pats], np.float64))
+        nf = [q.n_fragments for q in pats]
+        p.create_dataset("fragment_offset", data=np.concatenate([[0], np.cumsum(nf)]).astype(np.int64))
+        p.create_dataset("fragment_shape", data=np.concatenate([q.fragments for q in pats] + [np.zeros(0, np.int64)]).astype(np.int64))
+        p.create_dataset("fragment_position", data=np.concatenate([q.translations for q in pats] + [np.zeros((0, 3))]))
+        p.create_dataset("fragment_rotation", data=np.concatenate([q.rotations for q in pats] + [np.zeros((0, 3, 3))]))
+        p.create_dataset("fragment_quaternion", data=np.concatenate([q.quaternions for q in pats] + [np.zeros((0, 4))]))
     return path
 
 

@@ -216,9 +216,27 @@ def _x64(args):
 _EXTRA_COMMANDS = [_add_impact25, _add_patterns, _add_shatter, _add_chute, _add_bench]
 
 
+#: the output options of each command, checked (folder exists, is a folder, is writable)
+#: before any work starts
+OUTPUT_OPTIONS = {"impact25": ("out",), "patterns": ("out", "png"), "shatter": ("out", "png"),
+                  "chute": ("out", "png")}
+
+
+def check_command_outputs(args) -> None:
+    """Every output path of the command checked before any work (a ValueError naming it)."""
+    from jaxbreak.core.files import check_outputs
+
+    check_outputs([("--" + o, getattr(args, o, None)) for o in OUTPUT_OPTIONS.get(args.command, ())])
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    try:
+        check_command_outputs(args)
+    except ValueError as err:
+        sys.stderr.write(f"jaxbreak {args.command}: error: {err}\n")
+        return 1
     from jaxbreak.cli.compile_cache import enable_compilation_cache
     from jaxbreak.runner import SimulationError
 

@@ -4,12 +4,11 @@ from __future__ import annotations
 import os
 import time
 
-from jaxbreak.breakage.library import build_library
-from jaxbreak.breakage.library_file import save_library
-from jaxbreak.breakage.voronoi import force_velocity_correlations
+from jaxbreak.core.files import check_outputs
 from jaxbreak.core.validation import positive_number as _positive
-from jaxbreak.io.plots import plot_library
-from jaxbreak.world.shapes import ShapeTemplate, box, from_mesh, sphere, uv_sphere
+
+# the library modules (numpy, scipy, trimesh, matplotlib) load in run_cli, so that building the
+# parser and checking the outputs take no time
 
 __all__ = ["add_cli_arguments", "run_cli", "DEFAULT_SIZE_CLASSES"]
 
@@ -35,7 +34,9 @@ def add_cli_arguments(parser) -> None:
     parser.add_argument("--png", default=None, help="write a Fig. 2-like picture to this PNG file")
 
 
-def _cli_shape(args) -> tuple[ShapeTemplate, int | None]:
+def _cli_shape(args):
+    from jaxbreak.world.shapes import box, from_mesh, sphere, uv_sphere
+
     d = _positive(args.diameter, "--diameter")
     extra = {} if args.name is None else {"name": args.name}
     if args.shape == "uvsphere":
@@ -51,6 +52,12 @@ def _cli_shape(args) -> tuple[ShapeTemplate, int | None]:
 
 def run_cli(args) -> dict:
     """Run the ``patterns`` sub-command; returns a JSON-friendly summary dict."""
+    check_outputs([("--out", args.out), ("--png", args.png)])   # all outputs before any work
+    from jaxbreak.breakage.library import build_library
+    from jaxbreak.breakage.library_file import save_library
+    from jaxbreak.breakage.voronoi import force_velocity_correlations
+    from jaxbreak.io.plots import plot_library
+
     start = time.perf_counter()
     parent, sphere_resolution = _cli_shape(args)
     lib = build_library(parent, density=args.density, size_classes=args.size_classes,

@@ -17,7 +17,7 @@ import json
 
 import numpy as np
 
-from jaxbreak.core.files import atomic_path
+from jaxbreak.core.files import atomic_hdf5, atomic_path
 
 __all__ = ["write_result", "write_json", "read_result"]
 
@@ -49,24 +49,21 @@ def write_json(path: str, data: dict) -> None:
 
 def write_result(path: str, result, *, summary: dict, scene=None) -> None:
     """Write a :class:`~jaxbreak.simulate.SimulationResult` to HDF5 atomically."""
-    import h5py
-
-    with atomic_path(path, ".h5") as tmp:
-        with h5py.File(tmp, "w") as fh:
-            g = fh.create_group("frames")
-            for k, v in result.frames.items():
-                g.create_dataset(k, data=np.asarray(v), compression="gzip" if np.asarray(v).size > 1000 else None)
-            r = fh.create_group("records")
-            for k, v in _flatten(result.records).items():
-                r.create_dataset(k, data=np.asarray(v))
-            s = fh.create_group("summary")
-            s.attrs["json"] = json.dumps(jsonable(summary))
-            for k, v in jsonable(summary).items():
-                if isinstance(v, (int, float, str, bool)):
-                    s.attrs[k] = v
-            if scene is not None:
-                sh = fh.create_group("shapes")
-                sh.attrs["names"] = json.dumps([t.name for t in scene.all_shapes])
+    with atomic_hdf5(path) as fh:
+        g = fh.create_group("frames")
+        for k, v in result.frames.items():
+            g.create_dataset(k, data=np.asarray(v), compression="gzip" if np.asarray(v).size > 1000 else None)
+        r = fh.create_group("records")
+        for k, v in _flatten(result.records).items():
+            r.create_dataset(k, data=np.asarray(v))
+        s = fh.create_group("summary")
+        s.attrs["json"] = json.dumps(jsonable(summary))
+        for k, v in jsonable(summary).items():
+            if isinstance(v, (int, float, str, bool)):
+                s.attrs[k] = v
+        if scene is not None:
+            sh = fh.create_group("shapes")
+            sh.attrs["names"] = json.dumps([t.name for t in scene.all_shapes])
 
 
 def _flatten(tree, prefix=""):

@@ -14,6 +14,7 @@ import math
 
 import numpy as np
 
+from jaxbreak.core.files import check_outputs
 from jaxbreak.world import materials as mat
 from jaxbreak.io.plots import snapshot_png
 from jaxbreak.world.scene import Effects, Scene
@@ -141,6 +142,7 @@ def feed_train(opts: ChuteOptions, shapes, rng):
 
 
 def run_chute(opts: ChuteOptions, *, output: str | None = None, png: str | None = None, progress=None) -> dict:
+    check_outputs({"output": output, "png": png})   # before any work
     scene = chute_scene(opts)
     rng = np.random.default_rng(opts.seed)
     pos, sid = feed_train(opts, scene.shapes, rng)

@@ -17,6 +17,7 @@ import time
 
 import numpy as np
 
+from jaxbreak.core.files import check_outputs
 from jaxbreak.world import materials as mat
 from jaxbreak.io.plots import snapshot_png
 from jaxbreak.world.scene import Effects, Scene
@@ -111,6 +112,7 @@ def _charge(opts: ShatterOptions, rng):
 def run_shatter(opts: ShatterOptions, *, output: str | None = None, png: str | None = None, progress=None) -> dict:
     from jaxbreak.core.quaternion import random_np
 
+    check_outputs({"output": output, "png": png})   # before any work
     t0 = time.perf_counter()
     scene, extra = shatter_scene(opts)
     patterns_s = time.perf_counter() - t0
