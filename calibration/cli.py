@@ -257,7 +257,25 @@ def _run(args) -> tuple[dict, str]:
 
 
 def main(argv=None) -> int:
-    """Run the CLI; returns the exit status (0 ok, 1 bad input, 2 usage error)."""
+    """Run the CLI; returns the exit status (0 ok, 1 bad input, 2 usage error, 130
+    interrupted).  Every failure is one line on stderr; with ``argv=None`` (the real command
+    line) Ctrl-C ends the process at once with status 130."""
+    from jaxbreak.core.messages import error_line, install_interrupt_handler, interrupted
+
+    if argv is None:
+        install_interrupt_handler([PROG])
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:
+        return interrupted(PROG, exit_now=argv is None)
+    except SystemExit:
+        raise
+    except Exception as err:  # noqa: BLE001 - the one place every failure becomes one line
+        print(f"{PROG}: error: {error_line(err)}", file=sys.stderr)
+        return 1
+
+
+def _main(argv) -> int:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -269,19 +287,10 @@ def main(argv=None) -> int:
         return 2
     except SystemExit as ex:  # --help
         return int(ex.code or 0)
-    try:
-        _check_outputs(args)   # every output path before any work
-    except ValueError as err:
-        print(f"{PROG}: error: {' '.join(str(err).split())}", file=sys.stderr)
-        return 1
+    _check_outputs(args)   # every output path before any work
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        try:
-            summary, human = _run(args)
-        except (ValueError, OSError) as err:
-            msg = " ".join(str(err).split()) or type(err).__name__
-            print(f"{PROG}: error: {msg}", file=sys.stderr)
-            return 1
+        summary, human = _run(args)
     notes = [" ".join(str(w.message).split()) for w in caught]
     if args.json:
         summary = dict(summary, warnings=notes)

@@ -7,9 +7,20 @@ from __future__ import annotations
 
 import sys
 
-from calibration.cli import main
-
 __all__ = ["main"]
+
+
+def main(argv=None) -> int:
+    """:func:`calibration.cli.main`; on the real command line Ctrl-C is handled from the first
+    import on (``interrupted``, exit 130)."""
+    from jaxbreak.core.messages import install_interrupt_handler
+
+    if argv is None:
+        install_interrupt_handler(["jaxbreak.calibrate"])
+    from calibration.cli import main as calibration_main
+
+    return calibration_main(argv)
+
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -87,39 +87,59 @@ def load_library(path) -> PatternLibrary:
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise ValueError(f"path {path!r} is not a file")
-    with h5py.File(path, "r") as h5:
+    try:
+        h5 = h5py.File(path, "r")
+    except OSError as err:
+        raise ValueError(f"{path!r} is not a readable HDF5 file ({' '.join(str(err).split())})") from None
+    with h5:
         a = h5.attrs
         if a.get("format") != _FORMAT_NAME:
             raise ValueError(f"{path!r} is not a jaxbreak pattern library (format attribute {a.get('format')!r})")
-        if int(a["format_version"]) != FORMAT_VERSION:
-            raise ValueError(f"{path!r} has format_version {int(a['format_version'])}, this code reads {FORMAT_VERSION}")
-        classes = tuple(str(c.decode() if isinstance(c, bytes) else c) for c in a["size_classes"])
-        g = h5["shapes"]
-        names = list(g["name"].asstr()[()])
-        sclass = list(g["size_class"].asstr()[()])
-        cidx, level, parent = g["class_index"][()], g["level"][()], g["parent"][()]
-        breakable, is_sphere = g["breakable"][()], g["is_sphere"][()]
-        radius, volume = g["radius"][()], g["volume"][()]
-        inertia, origin, rot = g["inertia_per_density"][()], g["frame_origin"][()], g["frame_rotation"][()]
-        voff, verts = g["vertex_offset"][()], g["vertices"][()]
-        foff, faces = g["face_offset"][()], g["faces"][()]
-        shapes = []
-        for k in range(len(names)):
-            t = ShapeTemplate(
-                name=names[k], is_sphere=bool(is_sphere[k]), radius=float(radius[k]), volume=float(volume[k]),
-                inertia_per_density=np.array(inertia[k]), vertices=np.array(verts[voff[k]:voff[k + 1]]),
-                faces=np.array(faces[foff[k]:foff[k + 1]]), frame_origin=np.array(origin[k]),
-                frame_rotation=np.array(rot[k]), size_class=sclass[k], breakable=bool(breakable[k]))
-            shapes.append(LibraryShape(t, int(level[k]), int(parent[k]), int(cidx[k])))
-        p = h5["patterns"]
-        kinds = list(p["kind"].asstr()[()])
-        off = p["fragment_offset"][()]
-        fshape, fpos, frot = p["fragment_shape"][()], p["fragment_position"][()], p["fragment_rotation"][()]
-        pats = [Pattern(int(p["parent"][q]), int(p["class_index"][q]), kinds[q], int(p["n_seeds"][q]),
-                        float(p["seed_ratio"][q]), np.array(fshape[off[q]:off[q + 1]]),
-                        np.array(fpos[off[q]:off[q + 1]]), np.array(frot[off[q]:off[q + 1]]))
-                for q in range(len(kinds))]
-        return PatternLibrary(shapes, pats, classes, str(a["initial_class"]), float(a["density"]),
-                              int(a["levels"]), int(a["seed"]), float(a["explosion_offset"]))
+        version = a.get("format_version")
+        if version is None:
+            raise ValueError(f"{path!r}: pattern library without its format_version attribute")
+        try:
+            version = int(version)
+        except (TypeError, ValueError):
+            raise ValueError(f"{path!r}: format_version must be an integer, got {version!r}") from None
+        if version != FORMAT_VERSION:
+            raise ValueError(f"{path!r} has format_version {version}, this code reads {FORMAT_VERSION}")
+        try:
+            return _read_library(h5)
+        except KeyError as err:
+            why = " ".join(str(err.args[0] if err.args else err).split())
+            raise ValueError(f"{path!r}: pattern library with a missing member ({why})") from None
+        except (ValueError, TypeError, IndexError, OSError) as err:
+            raise ValueError(f"{path!r}: damaged pattern library ({' '.join(str(err).split())})") from None
 
 
+def _read_library(h5) -> PatternLibrary:
+    a = h5.attrs
+    classes = tuple(str(c.decode() if isinstance(c, bytes) else c) for c in a["size_classes"])
+    g = h5["shapes"]
+    names = list(g["name"].asstr()[()])
+    sclass = list(g["size_class"].asstr()[()])
+    cidx, level, parent = g["class_index"][()], g["level"][()], g["parent"][()]
+    breakable, is_sphere = g["breakable"][()], g["is_sphere"][()]
+    radius, volume = g["radius"][()], g["volume"][()]
+    inertia, origin, rot = g["inertia_per_density"][()], g["frame_origin"][()], g["frame_rotation"][()]
+    voff, verts = g["vertex_offset"][()], g["vertices"][()]
+    foff, faces = g["face_offset"][()], g["faces"][()]
+    shapes = []
+    for k in range(len(names)):
+        t = ShapeTemplate(
+            name=names[k], is_sphere=bool(is_sphere[k]), radius=float(radius[k]), volume=float(volume[k]),
+            inertia_per_density=np.array(inertia[k]), vertices=np.array(verts[voff[k]:voff[k + 1]]),
+            faces=np.array(faces[foff[k]:foff[k + 1]]), frame_origin=np.array(origin[k]),
+            frame_rotation=np.array(rot[k]), size_class=sclass[k], breakable=bool(breakable[k]))
+        shapes.append(LibraryShape(t, int(level[k]), int(parent[k]), int(cidx[k])))
+    p = h5["patterns"]
+    kinds = list(p["kind"].asstr()[()])
+    off = p["fragment_offset"][()]
+    fshape, fpos, frot = p["fragment_shape"][()], p["fragment_position"][()], p["fragment_rotation"][()]
+    pats = [Pattern(int(p["parent"][q]), int(p["class_index"][q]), kinds[q], int(p["n_seeds"][q]),
+                    float(p["seed_ratio"][q]), np.array(fshape[off[q]:off[q + 1]]),
+                    np.array(fpos[off[q]:off[q + 1]]), np.array(frot[off[q]:off[q + 1]]))
+            for q in range(len(kinds))]
+    return PatternLibrary(shapes, pats, classes, str(a["initial_class"]), float(a["density"]),
+                          int(a["levels"]), int(a["seed"]), float(a["explosion_offset"]))

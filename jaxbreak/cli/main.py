@@ -230,25 +230,33 @@ def check_command_outputs(args) -> None:
 
 
 def main(argv=None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        check_command_outputs(args)
-    except ValueError as err:
-        sys.stderr.write(f"jaxbreak {args.command}: error: {err}\n")
-        return 1
-    from jaxbreak.cli.compile_cache import enable_compilation_cache
-    from jaxbreak.runner import SimulationError
+    """Run the command line; returns the exit status (0 ok, 1 an error, 2 a usage error,
+    130 interrupted).  Every failure is one line on stderr, never a traceback; with
+    ``argv=None`` (the real command line) Ctrl-C ends the process at once with status 130."""
+    from jaxbreak.core.messages import error_line, install_interrupt_handler, interrupted, one_line_warnings
 
-    enable_compilation_cache()   # before anything is compiled: warm runs skip XLA compiles
-
+    prog = "jaxbreak"
+    name = [prog]
+    if argv is None:
+        install_interrupt_handler(name)
     try:
-        summary = args.func(args)
-    except (ValueError, OSError, SimulationError) as err:
-        msg = str(err).splitlines()[0] if str(err) else type(err).__name__
-        sys.stderr.write(f"jaxbreak {args.command}: error: {msg}\n")
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        prog = name[0] = f"jaxbreak {args.command}"
+        check_command_outputs(args)   # every output path, before any work
+        with one_line_warnings(prog):
+            from jaxbreak.cli.compile_cache import enable_compilation_cache
+
+            enable_compilation_cache()   # before anything is compiled: warm runs skip XLA compiles
+            summary = args.func(args)
+            _print(summary, getattr(args, "json", False))
+    except KeyboardInterrupt:
+        return interrupted(prog, exit_now=argv is None)
+    except SystemExit:
+        raise
+    except Exception as err:  # noqa: BLE001 - the one place every failure becomes one line
+        sys.stderr.write(f"{prog}: error: {error_line(err)}\n")
         return 1
-    _print(summary, getattr(args, "json", False))
     return 0
 
 

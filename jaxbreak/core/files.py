@@ -149,6 +149,17 @@ def clean_stale(folder: str, base: str) -> list[str]:
     return removed
 
 
+_ACTIVE: set = set()   # temporary files being written now (removed by an interrupted command line)
+
+
+def remove_active_temporaries() -> None:
+    """Remove the temporary files :func:`atomic_path` is writing now (for a process that is
+    about to end without unwinding, e.g. on Ctrl-C)."""
+    for tmp in list(_ACTIVE):
+        with contextlib.suppress(OSError):
+            os.remove(tmp)
+
+
 def _final_mode(path: str) -> int:
     # mkstemp makes 0600 files: keep the old file's permissions, else the umask's default
     try:
@@ -185,6 +196,7 @@ def atomic_path(path, suffix: str = ""):
     except OSError as err:
         raise OutputError(f"cannot write {path!r}: {err.strerror or err}", err.errno) from None
     os.close(fd)
+    _ACTIVE.add(tmp)
     try:
         try:
             yield tmp
@@ -203,6 +215,8 @@ def atomic_path(path, suffix: str = ""):
         with contextlib.suppress(OSError):
             os.remove(tmp)
         raise
+    finally:
+        _ACTIVE.discard(tmp)
     with contextlib.suppress(OSError):   # make the rename itself durable
         dfd = os.open(folder, os.O_RDONLY)
         try:

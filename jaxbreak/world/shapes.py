@@ -124,6 +124,11 @@ def convex_polyhedron(vertices, *, name: str = "polyhedron", size_class: str | N
     return _template_from_mesh(mesh, name=name, size_class=size_class, breakable=breakable)
 
 
+def _triangle_areas(tris) -> np.ndarray:
+    """Areas of (T, 3, 3) triangles."""
+    return 0.5 * np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=1)
+
+
 def _hull_faces(pts, hull):
     """Hull triangles re-indexed to ``hull.vertices`` order, wound outwards (qhull's
     ``equations`` hold the outward normals; its simplices have arbitrary winding)."""
@@ -209,25 +214,46 @@ def from_mesh(source, *, name: str | None = None, **kwargs) -> ShapeTemplate:
 
     import trimesh
 
+    from scipy.spatial import ConvexHull, QhullError
+
     if isinstance(source, (str, os.PathLike)):
-        if not os.path.exists(source):
-            raise ValueError(f"mesh file {os.fspath(source)!r} does not exist")
+        what = f"mesh file {os.fspath(source)!r}"
+        if not os.path.isfile(source):
+            raise ValueError(f"{what} does not exist" if not os.path.exists(source) else f"{what} is not a file")
         try:
             mesh = trimesh.load(source, force="mesh")
         except Exception as err:  # trimesh raises many types for unreadable files
-            raise ValueError(f"mesh file {os.fspath(source)!r} could not be read: {err}") from None
+            raise ValueError(f"{what} could not be read: {err}") from None
         name = name or os.path.splitext(os.path.basename(source))[0]
     else:
         mesh = source
         name = name or "mesh"
+        what = "mesh"
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) < 4:
-        raise ValueError("mesh must be a triangle mesh with at least 4 faces")
+        raise ValueError(f"{what} must be a triangle mesh with at least 4 faces")
+    verts = np.asarray(mesh.vertices, np.float64)
+    if not np.all(np.isfinite(verts)):
+        raise ValueError(f"{what} has non-finite vertex coordinates")
+    areas = _triangle_areas(np.asarray(mesh.triangles, np.float64))
+    scale = float(np.ptp(verts, axis=0).max())
+    if scale <= 0 or areas.sum() <= _REL_TOL * scale**2:
+        raise ValueError(f"{what} has zero area: it is not a solid")
+    bad = np.flatnonzero(areas <= _REL_TOL * scale**2)
+    if len(bad):
+        raise ValueError(f"{what} has {len(bad)} degenerate (zero-area) face(s), e.g. face {int(bad[0])}")
     if not mesh.is_watertight:
-        raise ValueError("mesh is not watertight (open or non-manifold): a particle must be a closed solid")
-    hull_volume = mesh.convex_hull.volume
+        raise ValueError(f"{what} is not watertight (open or non-manifold): a particle must be a closed solid")
+    # scipy's hull, not trimesh's: that one repairs windings through networkx (an optional
+    # dependency) and fails on a flat mesh instead of saying so
+    try:
+        hull_volume = float(ConvexHull(verts).volume)
+    except QhullError:
+        hull_volume = 0.0
+    if hull_volume <= _REL_TOL * scale**3:
+        raise ValueError(f"{what} has zero volume (flat): a particle must be a solid")
     if abs(abs(mesh.volume) - hull_volume) > 1e-6 * hull_volume:
         raise ValueError(
-            f"mesh is not convex (volume {abs(mesh.volume):.6g} m^3 vs convex hull {hull_volume:.6g} m^3)")
+            f"{what} is not convex (volume {abs(mesh.volume):.6g} m^3 vs convex hull {hull_volume:.6g} m^3)")
     return convex_polyhedron(mesh.vertices, name=name, **kwargs)
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import warnings
 from typing import Sequence
 
 import jax
@@ -104,18 +105,31 @@ def mesh_walls(source, *, material: int = 0, velocity=(0, 0, 0), name: str | Non
     import trimesh
 
     if isinstance(source, (str, os.PathLike)):
-        if not os.path.exists(source):
-            raise ValueError(f"wall mesh file {os.fspath(source)!r} does not exist")
+        what = f"wall mesh file {os.fspath(source)!r}"
+        if not os.path.isfile(source):
+            raise ValueError(f"{what} does not exist" if not os.path.exists(source) else f"{what} is not a file")
         try:
             mesh = trimesh.load(source, force="mesh")
         except Exception as err:
-            raise ValueError(f"wall mesh file {os.fspath(source)!r} could not be read: {err}") from None
+            raise ValueError(f"{what} could not be read: {err}") from None
         name = name or os.path.splitext(os.path.basename(source))[0]
     else:
         mesh, name = source, name or "mesh"
+        what = f"wall mesh {name!r}"
     if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-        raise ValueError("wall mesh must be a non-empty triangle mesh")
+        raise ValueError(f"{what} must be a non-empty triangle mesh")
     tris = np.asarray(mesh.triangles, np.float64)
+    if not np.all(np.isfinite(tris)):
+        raise ValueError(f"{what} has non-finite vertex coordinates")
+    area = 0.5 * np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=1)
+    scale = float(np.ptp(tris.reshape(-1, 3), axis=0).max())
+    tiny = 1e-12 * scale**2
+    if not area.sum() > tiny:
+        raise ValueError(f"{what} has zero area: no wall a particle could touch")
+    degenerate = int(np.sum(area <= tiny))
+    if degenerate:
+        warnings.warn(f"{what}: {degenerate} of {len(area)} triangles are degenerate (zero area) "
+                      "and are left out", stacklevel=2)
     if flip:
         tris = tris[:, ::-1]
     groups = [list(f) for f in mesh.facets]
@@ -123,10 +137,11 @@ def mesh_walls(source, *, material: int = 0, velocity=(0, 0, 0), name: str | Non
     groups += [[i] for i in range(len(tris)) if i not in seen]
     walls = []
     for k, g in enumerate(groups):
+        g = [i for i in g if area[i] > tiny]   # degenerate slivers (warned above): no contact
+        if not g:
+            continue
         t = tris[g]
         n = np.cross(t[0, 1] - t[0, 0], t[0, 2] - t[0, 0])
-        if np.linalg.norm(n) == 0:
-            continue  # degenerate sliver triangle: no area, no contact
         n = n / np.linalg.norm(n)
         walls.append(Wall("mesh", int(material), f"{name}_{k}", t[0, 0], n, triangles=t,
                           velocity=_tangential(velocity, n, "velocity") if len(g) > 0 else np.zeros(3)))
