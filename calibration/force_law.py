@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from jaxbreak.breakage.model import dumps_model_dict, load_model
+from jaxbreak.breakage.model import check_force_law, dumps_model_dict, load_model
 from jaxbreak.core.files import check_outputs, write_bytes_atomic
 
 from .data import ImpactData, impact_data_from_arrays, read_existing_json, read_impacts_csv
@@ -211,6 +211,11 @@ def fit_force_law(masses, velocities, forces, *, b: float | None = None,
         b = float(b)
         if not math.isfinite(b):
             raise ValueError(f"b must be finite; got {b!r}")
+        from jaxbreak.breakage.model import FORCE_LAW_B_RANGE
+
+        if not FORCE_LAW_B_RANGE[0] <= b <= FORCE_LAW_B_RANGE[1]:
+            raise ValueError(f"b must be in [{FORCE_LAW_B_RANGE[0]:g}, {FORCE_LAW_B_RANGE[1]:g}] (Hooke 0.5, "
+                             f"Hertz 0.6); got {b!r}")
     mid = _groups(m, mass_rtol)
     n_mass = int(mid.max()) + 1
     if b is None and n_mass < 2:
@@ -355,6 +360,10 @@ def calibrate_force_law(data, *, out=None, plot=None, b: float | None = None) ->
     existing = read_existing_json(out) or {}
     src = os.path.basename(data.source)
     fl = fit.force_law()
+    try:
+        check_force_law(fl["A"], fl["b"])
+    except ValueError as err:
+        raise ValueError(f"the fitted force law is implausible ({err}); check the impacts in {data.source}") from None
     fl["provenance"] = (
         f"fitted to {src}" + (f" (sha256 {data.sha256[:16]}...)" if data.sha256 else "")
         + f" by jaxbreak.calibrate force-law: median peak force per (mass, velocity), "

@@ -174,6 +174,11 @@ class PatternLibrary:
                 for f, t, r in zip(pattern.fragments, pattern.translations, pattern.rotations)]
 
 
+#: bound of |explosion_offset| as a fraction of the initial particle's radius (paper Fig. 2:
+#: +2 mm on a 40 mm particle is 0.1); beyond it fragments start far from where they broke
+MAX_OFFSET_FRACTION = 0.5
+
+
 def build_library(parent: ShapeTemplate, *, density: float, size_classes: Sequence[str],
                   initial_class: str | None = None, levels: int = 1, seed: int = 0,
                   explosion_offset: float = 0.0, sphere_resolution: int | None = None,
@@ -243,6 +248,10 @@ def build_library(parent: ShapeTemplate, *, density: float, size_classes: Sequen
                 "uv_sphere(diameter, resolution=18) (the paper's initial particle) or sphere_resolution=18")
         parent = uv_sphere(2.0 * parent.radius, sphere_resolution, name=parent.name)
     _check_polyhedron(parent, "parent")
+    if abs(offset) > MAX_OFFSET_FRACTION * parent.radius:
+        raise ValueError(
+            f"explosion_offset must be at most {MAX_OFFSET_FRACTION:g} x the particle radius "
+            f"({MAX_OFFSET_FRACTION * parent.radius:.4g} m for {parent.name!r}) in magnitude, got {offset!r} m")
 
     n_classes = len(labels)
     root = parent.replace(size_class=labels[i0], breakable=True)

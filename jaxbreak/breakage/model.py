@@ -90,6 +90,7 @@ _TOP_LEVEL_KEYS = (
     "probabilities",
     "min_energy_J_per_kg",
     "force_law",
+    "check_force_law",
     "provenance",
     "initial_classes",
     "mix",
@@ -294,10 +295,7 @@ def validate(model: BreakageModel) -> BreakageModel:
     _check_table(model.knots_J_per_kg, model.probabilities, model.min_energy_J_per_kg,
                  n_classes=len(classes), first_allowed=classes.index(model.initial_class),
                  key="", size_classes=classes)
-    a = _check_finite_number(model.force_law_A, "force_law.A")
-    if a <= 0:
-        raise ValueError(f"force_law.A must be > 0; got {a!r}")
-    _check_finite_number(model.force_law_b, "force_law.b")
+    check_force_law(model.force_law_A, model.force_law_b)
     for label, tab in model.other_tables.items():
         if label == model.initial_class:
             raise ValueError(
@@ -380,8 +378,7 @@ def _model_from_dict(d: Mapping) -> BreakageModel:
     fl = _require(d, "force_law")
     if not isinstance(fl, Mapping):
         raise ValueError("force_law must be an object {\"A\": ..., \"b\": ...}")
-    a_coef = _check_finite_number(_require(fl, "A", "force_law."), "force_law.A")
-    b_exp = _check_finite_number(_require(fl, "b", "force_law."), "force_law.b")
+    a_coef, b_exp = check_force_law(_require(fl, "A", "force_law."), _require(fl, "b", "force_law."))
     fl_prov = fl.get("provenance")
     if fl_prov is not None and not isinstance(fl_prov, str):
         raise ValueError("force_law.provenance must be a string")
@@ -416,6 +413,26 @@ def _model_from_dict(d: Mapping) -> BreakageModel:
         force_law_provenance=fl_prov,
         extra=extra,
     )
+
+
+#: physically plausible ranges of the force law a = A m^b (Eq. 2): Hooke contacts give
+#: b = 1/2, Hertz 3/5, and A = sqrt(k) g(zeta) is ~1e3 for k = 1e6 N/m
+FORCE_LAW_B_RANGE = (-1.0, 3.0)
+FORCE_LAW_A_MAX = 1e9
+
+
+def check_force_law(A, b) -> tuple[float, float]:
+    """(A, b) as floats if plausible, else a ValueError naming ``force_law.A`` / ``force_law.b``."""
+    a = _check_finite_number(A, "force_law.A")
+    if a <= 0:
+        raise ValueError(f"force_law.A must be > 0; got {A!r}")
+    if a > FORCE_LAW_A_MAX:
+        raise ValueError(f"force_law.A must be at most {FORCE_LAW_A_MAX:g} N s/m/kg^b (implausible); got {A!r}")
+    b = _check_finite_number(b, "force_law.b")
+    lo, hi = FORCE_LAW_B_RANGE
+    if not lo <= b <= hi:
+        raise ValueError(f"force_law.b must be in [{lo:g}, {hi:g}] (Hooke 0.5, Hertz 0.6); got {b!r}")
+    return a, b
 
 
 def load_model(source: str | os.PathLike | Mapping | BreakageModel) -> BreakageModel:

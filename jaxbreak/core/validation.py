@@ -10,7 +10,8 @@ from typing import Callable
 
 import numpy as np
 
-__all__ = ["positive_number", "finite_number", "positive_int", "optional_positive_int", "resolve_capacity"]
+__all__ = ["positive_number", "finite_number", "positive_int", "optional_positive_int", "resolve_capacity",
+           "SLOT_BYTES", "memory_limit", "check_memory"]
 
 
 def finite_number(value, name: str) -> float:
@@ -63,3 +64,53 @@ def resolve_capacity(value, name: str, auto: Callable[[], int | None]) -> int | 
     if value is not None and (isinstance(value, bool) or int(value) != value or value < 1):
         raise ValueError(f"{name} must be 'auto', None or a positive integer, got {value!r}")
     return None if value is None else int(value)
+
+
+#: a conservative estimate of the memory one particle slot takes in a run [bytes]: the state
+#: (~30 numbers), its wall springs, its share of the contact lists and the step's temporaries
+SLOT_BYTES = 2048
+
+
+def _bytes(text: str) -> float:
+    units = {"": 1, "k": 2**10, "m": 2**20, "g": 2**30, "t": 2**40}
+    t = text.strip().lower().rstrip("b").rstrip("i")
+    unit = t[-1] if t and t[-1] in units else ""
+    return float(t[:-1] if unit else t) * units[unit]
+
+
+def memory_limit() -> float:
+    """The memory a run may plan for [bytes]: ``JAXBREAK_MAX_MEMORY`` (e.g. ``8G``) if set,
+    else 80 % of the machine's physical memory."""
+    import os
+
+    env = os.environ.get("JAXBREAK_MAX_MEMORY")
+    if env:
+        try:
+            v = _bytes(env)
+        except (ValueError, IndexError):
+            raise ValueError(f"JAXBREAK_MAX_MEMORY must be a size like 8G or 500M, got {env!r}") from None
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"JAXBREAK_MAX_MEMORY must be a size > 0, got {env!r}")
+        return v
+    try:
+        return 0.8 * os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return 64 * 2.0**30
+
+
+def _fmt_bytes(n: float) -> str:
+    for unit, size in (("TB", 2**40), ("GB", 2**30), ("MB", 2**20), ("kB", 2**10)):
+        if n >= size:
+            return f"{n / size:.3g} {unit}"
+    return f"{n:.0f} B"
+
+
+def check_memory(what: str, slots: float, *, bytes_per_slot: float = SLOT_BYTES) -> None:
+    """Refuse, before allocating, a run of ``slots`` particle slots (particles x replicates)
+    whose memory estimate exceeds :func:`memory_limit`; the ValueError names ``what``, the
+    estimate and the limit."""
+    need = float(slots) * float(bytes_per_slot)
+    limit = memory_limit()
+    if need > limit:
+        raise ValueError(f"{what}: {float(slots):.4g} particle slots would need about {_fmt_bytes(need)} of "
+                         f"memory, more than the {_fmt_bytes(limit)} allowed (JAXBREAK_MAX_MEMORY sets the limit)")

@@ -15,6 +15,8 @@ import time
 import jax
 import numpy as np
 
+from jaxbreak.core.validation import check_memory
+
 from jaxbreak.world import materials as mat
 from jaxbreak.world.scene import Effects, Scene
 from jaxbreak.world.shapes import random_convex, sphere, uv_sphere
@@ -40,6 +42,7 @@ class BenchOptions:
             v = getattr(self, name)
             if int(v) != v or v < 1:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        check_memory(f"n = {self.n}", self.n)
 
 
 D = 0.040

@@ -125,6 +125,9 @@ def feed_train(opts: ChuteOptions, shapes, rng):
     masses = np.array([s.mass(mat.SINTER_CONVEYING.density) for s in shapes])
     total = opts.mass_flow * opts.duration
     # number of particles per size so that the mass fractions follow Table 5
+    from jaxbreak.core.validation import check_memory
+
+    check_memory(f"mass_flow x duration = {total:g} kg of feed", float(np.sum(np.maximum(1, total * frac / masses))))
     counts = np.maximum(1, np.round(total * frac / masses)).astype(int)
     ids = rng.permutation(np.repeat(np.arange(len(diam)), counts))
     length = opts.belt_speed * opts.duration

@@ -62,6 +62,9 @@ class DropOptions:
             raise ValueError(f"contact must be 'hooke' or 'hertz', got {self.contact!r}")
         if int(self.orientations) != self.orientations or self.orientations < 1:
             raise ValueError(f"orientations must be a positive integer, got {self.orientations!r}")
+        from jaxbreak.core.validation import check_memory
+
+        check_memory(f"orientations = {self.orientations}", self.orientations)
         if self.dt is not None and not (math.isfinite(self.dt) and self.dt > 0):
             raise ValueError(f"dt must be a positive number of seconds, got {self.dt!r}")
         if self.dtype not in ("float32", "float64"):

@@ -63,6 +63,10 @@ class ImpactOptions:
             v = getattr(self, name)
             if int(v) != v or v < 1:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        from jaxbreak.core.validation import check_memory
+
+        check_memory(f"n_particles x replicates = {self.n_particles} x {self.replicates}",
+                     self.n_particles * self.replicates)
 
 
 def scene_force_law(stiffness: float, restitution: float) -> tuple[float, float]:
@@ -79,20 +83,20 @@ def sinter_breakage(*, diameter, density, resolution, size_classes, levels, patt
 
     Without a model file the embedded illustrative model is used with the force law of the
     scene's Hooke stiffness (b = 1/2, A = √k g(ζ), sinter-steel restitution)."""
+    inter = mat.SHATTER_INTERACTIONS[("sinter", "steel")]
+    if model_path is None:
+        A, b = scene_force_law(stiffness, inter.restitution)
+        model = dataclasses.replace(default_model(), force_law_A=A, force_law_b=b)
+        source = "analytic Hooke peak force for the scene's stiffness and sinter-steel restitution"
+    else:   # the model file first: a bad one fails before the library is built
+        model = load_model(model_path)
+        source = f"model file {model_path}"
     cache_status = "given"
     if library is None:   # built once, then loaded from the pattern cache (jaxbreak.breakage.cache)
         parent = uv_sphere(diameter, resolution, name=size_classes[0])
         library, info = cached_library(parent, density=density, size_classes=list(size_classes),
                                        levels=levels, seed=pattern_seed, explosion_offset=explosion_offset)
         cache_status = info.status
-    inter = mat.SHATTER_INTERACTIONS[("sinter", "steel")]
-    if model_path is None:
-        A, b = scene_force_law(stiffness, inter.restitution)
-        model = dataclasses.replace(default_model(), force_law_A=A, force_law_b=b)
-        source = "analytic Hooke peak force for the scene's stiffness and sinter-steel restitution"
-    else:
-        model = load_model(model_path)
-        source = f"model file {model_path}"
     setup = BreakageSetup(library, model, delay=delay, velocity_factor=velocity_factor, surface_energy=surface_energy)
     return library, model, setup, source, cache_status
 
@@ -145,14 +149,18 @@ def run_impact(opts: ImpactOptions, *, library=None, return_states: bool = False
     gap = 1e-3
     xy = _grid(n, 1.6 * opts.diameter)
     pos = np.column_stack([xy, np.full(n, parent.radius + gap)])
+    expected = setup.expected_fragments(0.5 * opts.velocity**2)
+    initial = capacity_bucket(math.ceil(1.25 * n * expected))
+    from jaxbreak.core.validation import check_memory
+
+    check_memory(f"{opts.replicates} replicates x {initial} slots (the expected fragments)",
+                 opts.replicates * (initial if opts.capacity is None else max(int(opts.capacity), initial)))
     t_contact = math.pi * math.sqrt(parent.mass(opts.density) / opts.stiffness)
     n_steps = int(math.ceil((gap / opts.velocity + 1.5 * t_contact) / scene.dt)) + 2 * opts.delay + 100
     states = [scene.make_state(capacity=n, position=pos, velocity=[0, 0, -opts.velocity],
                                orientation=random_orientations(n, 7919 * (opts.seed + r)), seed=opts.seed + r)
               for r in range(opts.replicates)]
     batch = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
-    expected = setup.expected_fragments(0.5 * opts.velocity**2)
-    initial = capacity_bucket(math.ceil(1.25 * n * expected))
     capacity = "auto" if opts.capacity is None else int(opts.capacity)
     res = simulate(scene, batch, n_steps, chunk_steps=chunk_steps or max(n_steps // 4, 1), record=psd_record,
                    capacity=capacity, initial_capacity=initial, sample_every=None)

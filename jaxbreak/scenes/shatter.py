@@ -64,6 +64,9 @@ class ShatterOptions:
             v = getattr(self, name)
             if int(v) != v or v < 1:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        from jaxbreak.core.validation import check_memory
+
+        check_memory(f"n_particles = {self.n_particles}", self.n_particles)
 
 
 def shatter_scene(opts: ShatterOptions):
@@ -126,6 +129,9 @@ def run_shatter(opts: ShatterOptions, *, output: str | None = None, png: str | N
         # the drop's specific energy g h (Fig. 3); the runner grows it if breakage needs more
         expected = scene.breakage.expected_fragments(9.81 * opts.height)
         initial = capacity_bucket(math.ceil(1.25 * n * expected))
+        from jaxbreak.core.validation import check_memory
+
+        check_memory(f"{n} particles x {expected:.3g} expected fragments", initial)
     capacity = n
     state = scene.make_state(capacity=capacity, position=pos, velocity=[0, 0, -v_impact],
                              orientation=random_np(rng, n), seed=opts.seed)

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxbreak.core import quaternion as quat
+from jaxbreak.core.validation import SLOT_BYTES, check_memory, finite_number
 
 __all__ = ["ParticleState", "make_state", "random_orientations", "resize_state", "live_extent", "capacity_bucket",
            "SLOT_FIELDS"]
@@ -94,9 +95,40 @@ def _as_array(value, shape, name, dtype=np.float64):
     return arr
 
 
+#: default bound of :func:`make_state`'s start overlap check (fraction of the smaller radius)
+MAX_INITIAL_OVERLAP = 0.5
+
+
+def check_initial_overlap(position, volume, limit: float = MAX_INITIAL_OVERLAP) -> None:
+    """A ValueError naming the pair if two particles start overlapped by more than ``limit``
+    times the smaller volume-equivalent radius (such a start makes them fly apart at
+    unphysical speeds)."""
+    from scipy.spatial import cKDTree
+
+    limit = finite_number(limit, "max_initial_overlap")
+    if limit < 0:
+        raise ValueError(f"max_initial_overlap must be >= 0, got {limit!r}")
+    pos = np.asarray(position, np.float64)
+    if len(pos) < 2:
+        return
+    r = np.cbrt(3.0 * np.asarray(volume, np.float64) / (4.0 * np.pi))
+    pairs = cKDTree(pos).query_pairs(2.0 * float(r.max()), output_type="ndarray")
+    if len(pairs) == 0:
+        return
+    i, j = pairs[:, 0], pairs[:, 1]
+    d = np.linalg.norm(pos[i] - pos[j], axis=1)
+    ratio = (r[i] + r[j] - d) / np.minimum(r[i], r[j])
+    k = int(np.argmax(ratio))
+    if ratio[k] > limit:
+        raise ValueError(
+            f"position: particles {int(i[k])} and {int(j[k])} start overlapped by {100 * ratio[k]:.0f} % of the "
+            f"smaller radius ({int(np.sum(ratio > limit))} pair(s) above max_initial_overlap = {limit:g}); "
+            "move them apart or pass max_initial_overlap=None")
+
+
 def make_state(*, capacity: int, shapes, densities: Sequence[float], position, shape_id,
                material_id=0, velocity=0.0, orientation=None, angular_velocity=0.0, n_walls: int = 0,
-               seed: int = 0, dtype="float32") -> ParticleState:
+               seed: int = 0, dtype="float32", max_initial_overlap: float | None = MAX_INITIAL_OVERLAP) -> ParticleState:
     """Build a state on the host.
 
     Args:
@@ -107,6 +139,8 @@ def make_state(*, capacity: int, shapes, densities: Sequence[float], position, s
       velocity, angular_velocity: (N, 3) or broadcastable; orientation (N, 4) (default identity).
       n_walls: number of walls W (for the per-wall tangential springs).
       seed: root of the per-particle keys.
+      max_initial_overlap: the largest overlap two particles may start with, as a fraction
+        of the smaller one's volume-equivalent radius (None: no check).
     Raises:
       ValueError: N > capacity, NaN input, unknown shape or material ids, bad quaternions.
     """
@@ -118,6 +152,7 @@ def make_state(*, capacity: int, shapes, densities: Sequence[float], position, s
         raise ValueError(f"capacity must be a positive integer, got {capacity!r}")
     if n > capacity:
         raise ValueError(f"capacity ({capacity}) is below the particle count ({n})")
+    check_memory(f"capacity {int(capacity)}", int(capacity), bytes_per_slot=SLOT_BYTES + 24 * int(n_walls))
     pos = _as_array(pos, (n, 3), "position")
     vel = _as_array(velocity, (n, 3), "velocity")
     omega = _as_array(angular_velocity, (n, 3), "angular_velocity")
@@ -139,6 +174,8 @@ def make_state(*, capacity: int, shapes, densities: Sequence[float], position, s
         raise ValueError(f"material_id must be in [0, {len(densities)}), got values in [{mid.min()}, {mid.max()}]")
     dens = np.asarray(densities, np.float64)
     vol = np.array([shapes[s].volume for s in sid])
+    if max_initial_overlap is not None:
+        check_initial_overlap(pos, vol, max_initial_overlap)
     inertia = np.array([shapes[s].inertia_per_density for s in sid]).reshape(n, 3) * dens[mid][:, None]
 
     def pad(a, fill=0):
