@@ -218,6 +218,16 @@ def _human_force_law(res) -> str:
     return "\n".join(lines)
 
 
+def _check_outputs(args) -> None:
+    from jaxbreak.core.files import check_outputs
+
+    suffix = ".png" if args.command == "probabilities" else "_force_law.png"
+    outs = [("--out", args.out), ("--plot", _plot_path(args, suffix))]
+    if args.command == "force-law":
+        outs.append(("--impacts-out", getattr(args, "impacts_out", None)))
+    check_outputs(outs)
+
+
 def _run(args) -> tuple[dict, str]:
     from .force_law import calibrate_force_law
     from .probabilities import calibrate_probabilities
@@ -247,7 +257,25 @@ def _run(args) -> tuple[dict, str]:
 
 
 def main(argv=None) -> int:
-    """Run the CLI; returns the exit status (0 ok, 1 bad input, 2 usage error)."""
+    """Run the CLI; returns the exit status (0 ok, 1 bad input, 2 usage error, 130
+    interrupted).  Every failure is one line on stderr; with ``argv=None`` (the real command
+    line) Ctrl-C ends the process at once with status 130."""
+    from jaxbreak.core.messages import error_line, install_interrupt_handler, interrupted
+
+    if argv is None:
+        install_interrupt_handler([PROG])
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:
+        return interrupted(PROG, exit_now=argv is None)
+    except SystemExit:
+        raise
+    except Exception as err:  # noqa: BLE001 - the one place every failure becomes one line
+        print(f"{PROG}: error: {error_line(err)}", file=sys.stderr)
+        return 1
+
+
+def _main(argv) -> int:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -259,14 +287,10 @@ def main(argv=None) -> int:
         return 2
     except SystemExit as ex:  # --help
         return int(ex.code or 0)
+    _check_outputs(args)   # every output path before any work
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        try:
-            summary, human = _run(args)
-        except (ValueError, OSError) as err:
-            msg = " ".join(str(err).split()) or type(err).__name__
-            print(f"{PROG}: error: {msg}", file=sys.stderr)
-            return 1
+        summary, human = _run(args)
     notes = [" ".join(str(w.message).split()) for w in caught]
     if args.json:
         summary = dict(summary, warnings=notes)

@@ -17,6 +17,7 @@ import time
 
 import numpy as np
 
+from jaxbreak.core.files import check_outputs
 from jaxbreak.world import materials as mat
 from jaxbreak.io.plots import snapshot_png
 from jaxbreak.world.scene import Effects, Scene
@@ -63,6 +64,9 @@ class ShatterOptions:
             v = getattr(self, name)
             if int(v) != v or v < 1:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        from jaxbreak.core.validation import check_memory
+
+        check_memory(f"n_particles = {self.n_particles}", self.n_particles)
 
 
 def shatter_scene(opts: ShatterOptions):
@@ -111,6 +115,7 @@ def _charge(opts: ShatterOptions, rng):
 def run_shatter(opts: ShatterOptions, *, output: str | None = None, png: str | None = None, progress=None) -> dict:
     from jaxbreak.core.quaternion import random_np
 
+    check_outputs({"output": output, "png": png})   # before any work
     t0 = time.perf_counter()
     scene, extra = shatter_scene(opts)
     patterns_s = time.perf_counter() - t0
@@ -124,6 +129,9 @@ def run_shatter(opts: ShatterOptions, *, output: str | None = None, png: str | N
         # the drop's specific energy g h (Fig. 3); the runner grows it if breakage needs more
         expected = scene.breakage.expected_fragments(9.81 * opts.height)
         initial = capacity_bucket(math.ceil(1.25 * n * expected))
+        from jaxbreak.core.validation import check_memory
+
+        check_memory(f"{n} particles x {expected:.3g} expected fragments", initial)
     capacity = n
     state = scene.make_state(capacity=capacity, position=pos, velocity=[0, 0, -v_impact],
                              orientation=random_np(rng, n), seed=opts.seed)
