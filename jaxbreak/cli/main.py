@@ -43,6 +43,7 @@ def _add_drop(sub):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-gravity", action="store_true")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--vtk", default=None, metavar="DIR", help=_VTK_HELP)
     p.set_defaults(func=_run_drop)
 
 
@@ -57,7 +58,7 @@ def _run_drop(args):
                        stiffness=args.stiffness, friction=args.friction, rolling_friction=args.rolling_friction,
                        tension=not args.no_tension, dt=args.dt, dtype=args.dtype, orientations=args.orientations,
                        seed=args.seed, gravity=not args.no_gravity)
-    return run_drop(opts)
+    return run_drop(opts, vtk=args.vtk)
 
 
 def _print(summary, as_json):
@@ -98,6 +99,7 @@ def _add_impact25(sub):
                    help="fixed number of particle slots (default: grown on demand from the expected fragments)")
     p.add_argument("--out", default=None, help="write the summary JSON here (atomically)")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--vtk", default=None, metavar="DIR", help=_VTK_HELP)
     p.set_defaults(func=_run_impact25)
 
 
@@ -108,7 +110,7 @@ def _run_impact25(args):
     out = run_impact(ImpactOptions(
         velocity=args.velocity, replicates=args.replicates, model=args.model, n_particles=args.particles,
         resolution=args.resolution, levels=args.levels, delay=args.delay, stiffness=args.stiffness, dt=args.dt,
-        dtype=args.dtype, seed=args.seed, explosion_offset=args.offset, capacity=args.capacity))
+        dtype=args.dtype, seed=args.seed, explosion_offset=args.offset, capacity=args.capacity), vtk=args.vtk)
     if args.out:
         from jaxbreak.io.results import write_json
         write_json(args.out, out)
@@ -144,6 +146,7 @@ def _add_shatter(sub):
     p.add_argument("--out", default="shatter.h5", help="HDF5 result file")
     p.add_argument("--png", default="shatter.png", help="snapshot coloured by particle mass")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--vtk", default=None, metavar="DIR", help=_VTK_HELP)
     p.set_defaults(func=_run_shatter)
 
 
@@ -155,9 +158,9 @@ def _run_shatter(args):
         n_particles=args.particles, height=args.height, duration=args.duration, resolution=args.resolution,
         breakage=not args.no_breakage, particle_contact=not args.no_particle_contact, levels=args.levels,
         stiffness=args.stiffness, dt=args.dt, dtype=args.dtype, seed=args.seed, model=args.model,
-        exact_polyhedra=args.exact_polyhedra, capacity=args.capacity), output=args.out, png=args.png)
+        exact_polyhedra=args.exact_polyhedra, capacity=args.capacity), output=args.out, png=args.png, vtk=args.vtk)
     out.pop("_result", None)
-    out.update(output=args.out, png=args.png)
+    out.update(output=args.out, png=args.png, vtk=args.vtk)
     return out
 
 
@@ -174,6 +177,7 @@ def _add_chute(sub):
     p.add_argument("--out", default="chute.h5")
     p.add_argument("--png", default="chute.png")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--vtk", default=None, metavar="DIR", help=_VTK_HELP)
     p.set_defaults(func=_run_chute)
 
 
@@ -183,9 +187,9 @@ def _run_chute(args):
     _x64(args)
     out = run_chute(ChuteOptions(mass_flow=args.mass_flow, duration=args.duration, shape=args.shape,
                                  resolution=args.resolution, walls_stl=tuple(args.stl), dt=args.dt,
-                                 dtype=args.dtype, seed=args.seed), output=args.out, png=args.png)
+                                 dtype=args.dtype, seed=args.seed), output=args.out, png=args.png, vtk=args.vtk)
     out.pop("_result", None)
-    out.update(output=args.out, png=args.png)
+    out.update(output=args.out, png=args.png, vtk=args.vtk)
     return out
 
 
@@ -207,13 +211,31 @@ def _run_bench(args):
     return run_bench(BenchOptions(n=args.n, steps=args.steps, shape=args.shape, dtype=args.dtype, repeats=args.repeats))
 
 
+_VTK_HELP = ("write a ParaView time series into folder DIR (made if missing): particles.pvd (polyhedra), "
+             "spheres.pvd (points with a radius), walls.vtu")
+
+
+def _add_export(sub):
+    p = sub.add_parser("export", help="convert a result file (HDF5, from --out) to other formats")
+    p.add_argument("result", metavar="RUN.h5", help="result file written by a scene's --out")
+    p.add_argument("--vtk", required=True, metavar="DIR", help=_VTK_HELP)
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.set_defaults(func=_run_export)
+
+
+def _run_export(args):
+    from jaxbreak.io.vtk import export_result_vtk
+
+    return {"result": args.result, **export_result_vtk(args.result, args.vtk)}
+
+
 def _x64(args):
     if getattr(args, "dtype", None) == "float64":
         import jax
         jax.config.update("jax_enable_x64", True)
 
 
-_EXTRA_COMMANDS = [_add_impact25, _add_patterns, _add_shatter, _add_chute, _add_bench]
+_EXTRA_COMMANDS = [_add_impact25, _add_patterns, _add_shatter, _add_chute, _add_bench, _add_export]
 
 
 def main(argv=None) -> int:

@@ -140,7 +140,10 @@ def feed_train(opts: ChuteOptions, shapes, rng):
     return np.array(pos), np.array(out_ids)
 
 
-def run_chute(opts: ChuteOptions, *, output: str | None = None, png: str | None = None, progress=None) -> dict:
+def run_chute(opts: ChuteOptions, *, output: str | None = None, png: str | None = None, progress=None,
+              vtk: str | None = None) -> dict:
+    """Run the chute; ``output``: HDF5 result file, ``png``: snapshot, ``vtk``: folder for a
+    ParaView time series (:func:`jaxbreak.io.vtk.write_vtk`, a frame per chunk)."""
     scene = chute_scene(opts)
     rng = np.random.default_rng(opts.seed)
     pos, sid = feed_train(opts, scene.shapes, rng)
@@ -167,5 +170,9 @@ def run_chute(opts: ChuteOptions, *, output: str | None = None, png: str | None 
         write_result(output, res, summary=summary, scene=scene)
     if png is not None:
         snapshot_png(png, final.position, final.mass, final.alive, title=f"chute t = {float(final.time):.2f} s")
+    if vtk is not None:
+        from jaxbreak.io.geometry import scene_geometry
+        from jaxbreak.io.vtk import write_vtk_runs
+        write_vtk_runs(vtk, res.frames, scene_geometry(scene), final=res.state)
     summary["_result"] = res
     return summary

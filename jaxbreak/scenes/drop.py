@@ -123,6 +123,36 @@ def drop_record(state, n_contacts, params=None):
             "z": state.position[0, 2]}
 
 
+def drop_pose_record(state, n_contacts, params=None):
+    """:func:`drop_record` plus the particle's pose and velocities (for the VTK frames)."""
+    return {**drop_record(state, n_contacts, params), "position": state.position[0],
+            "orientation": state.orientation[0], "velocity": state.velocity[0],
+            "angular_velocity": state.angular_velocity[0]}
+
+
+def _pose_frames(rec, scene, batch, n_steps, max_frames=101):
+    """Frames (runner layout, replicates on axis 1) from the per-step pose records: the
+    initial state and about ``max_frames`` evenly spaced steps."""
+    idx = np.unique(np.linspace(0, n_steps - 1, min(n_steps, max_frames - 1)).astype(int))
+    n_rep = rec["position"].shape[0]
+
+    def stack(first, per_step):     # (R, ...) initial, (R, steps, ...) records -> (F, R, 1, ...)
+        x = np.concatenate([np.asarray(first)[:, None], np.asarray(per_step)[:, idx]], 1)
+        return np.swapaxes(x, 0, 1)[:, :, None]
+
+    b = jax.tree_util.tree_map(np.asarray, batch)
+    frames = {"time": np.repeat(np.concatenate([[0.0], (idx + 1) * scene.dt])[:, None], n_rep, 1),
+              "position": stack(b.position[:, 0], rec["position"]),
+              "orientation": stack(b.orientation[:, 0], rec["orientation"]),
+              "velocity": stack(b.velocity[:, 0], rec["velocity"]),
+              "angular_velocity": stack(b.angular_velocity[:, 0], rec["angular_velocity"]),
+              "compressive_force": stack(b.compressive_force[:, 0], rec["cf"])}
+    shape = frames["time"].shape + (1,)
+    frames.update(alive=np.ones(shape, bool), shape_id=np.zeros(shape, np.int32), level=np.ones(shape, np.int32),
+                  mass=np.broadcast_to(b.mass[None, :, :1], shape).copy())
+    return frames
+
+
 def _initial_height(shape: ShapeTemplate, q: np.ndarray, gap: float) -> float:
     """Centroid height so that the lowest point is ``gap`` above the plate."""
     if shape.is_sphere:
@@ -131,8 +161,12 @@ def _initial_height(shape: ShapeTemplate, q: np.ndarray, gap: float) -> float:
     return float(-(shape.vertices @ rot.T)[:, 2].min()) + gap
 
 
-def run_drop(opts: DropOptions, *, shape: ShapeTemplate | None = None, return_records: bool = False):
-    """Run the drop test (``opts.orientations`` random orientations as one vmapped batch)."""
+def run_drop(opts: DropOptions, *, shape: ShapeTemplate | None = None, return_records: bool = False,
+             vtk: str | None = None):
+    """Run the drop test (``opts.orientations`` random orientations as one vmapped batch).
+
+    ``vtk``: folder for a ParaView time series of the particle (about 100 frames over the
+    run; orientation r of several in ``vtk/replicate_<rrr>``)."""
     shape = shape or particle_shape(opts)
     scene = drop_scene(opts, shape)
     m = shape.mass(opts.density)
@@ -148,7 +182,8 @@ def run_drop(opts: DropOptions, *, shape: ShapeTemplate | None = None, return_re
     batch = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
     import time
 
-    fn, params = _batched_drop(scene.step_config(), n_steps), scene.params()
+    fn = _batched_drop(scene.step_config(), n_steps, drop_record if vtk is None else drop_pose_record)
+    params = scene.params()
     t0 = time.perf_counter()
     exe = fn.lower(params, batch).compile()      # compile apart from the run, to report both
     t1 = time.perf_counter()
@@ -159,15 +194,20 @@ def run_drop(opts: DropOptions, *, shape: ShapeTemplate | None = None, return_re
     summary = _drop_summary(opts, scene, shape, m, per, n_steps)
     summary["compute_s"] = compute_s   # compile + run of the batch
     summary.update(patterns_s=0.0, compile_s=t1 - t0, run_s=t2 - t1)
+    if vtk is not None:
+        from jaxbreak.io.geometry import scene_geometry
+        from jaxbreak.io.vtk import write_vtk_runs
+        write_vtk_runs(vtk, _pose_frames(rec, scene, batch, n_steps), scene_geometry(scene))
+        summary["vtk"] = vtk
     if return_records:
         return summary, rec
     return summary
 
 
 @functools.lru_cache(maxsize=32)
-def _batched_drop(cfg, n_steps):
-    """One compiled, vmapped drop run per (step config, length): reused across calls."""
-    return jax.jit(jax.vmap(lambda params, state: run_steps(cfg, params, state, n_steps, record=drop_record)[2],
+def _batched_drop(cfg, n_steps, record=drop_record):
+    """One compiled, vmapped drop run per (step config, length, record): reused across calls."""
+    return jax.jit(jax.vmap(lambda params, state: run_steps(cfg, params, state, n_steps, record=record)[2],
                             in_axes=(None, 0)))
 
 

@@ -129,9 +129,11 @@ def _grid(n, spacing):
     return (ij - (side - 1) / 2) * spacing
 
 
-def run_impact(opts: ImpactOptions, *, library=None, return_states: bool = False, chunk_steps: int | None = None):
+def run_impact(opts: ImpactOptions, *, library=None, return_states: bool = False, chunk_steps: int | None = None,
+               vtk: str | None = None):
     """Run the scene (all replicates as one vmapped run); returns the summary (and the
-    final batched state and the records if asked).
+    final batched state and the records if asked).  ``vtk``: folder for a ParaView time
+    series (a frame per chunk; replicate r of several in ``vtk/replicate_<rrr>``).
 
     The particle slots start at the expected number of particles after the impact (the
     model's fragments at E = v²/2, :meth:`~jaxbreak.breakage.setup.BreakageSetup.expected_fragments`)
@@ -154,8 +156,9 @@ def run_impact(opts: ImpactOptions, *, library=None, return_states: bool = False
     expected = setup.expected_fragments(0.5 * opts.velocity**2)
     initial = capacity_bucket(math.ceil(1.25 * n * expected))
     capacity = "auto" if opts.capacity is None else int(opts.capacity)
-    res = simulate(scene, batch, n_steps, chunk_steps=chunk_steps or max(n_steps // 4, 1), record=psd_record,
-                   capacity=capacity, initial_capacity=initial, sample_every=None)
+    chunk = chunk_steps or max(n_steps // 4, 1)
+    res = simulate(scene, batch, n_steps, chunk_steps=chunk, record=psd_record,
+                   capacity=capacity, initial_capacity=initial, sample_every=None if vtk is None else chunk)
     final, rec = res.state, res.records
     capacity = final.capacity
     cm = np.asarray(rec["class_mass"])[:, -1]          # (R, J) at the end
@@ -184,6 +187,11 @@ def run_impact(opts: ImpactOptions, *, library=None, return_states: bool = False
         "n_breakage_events_per_replicate": np.asarray(final.breakage_events).tolist(),
         "particle_contact": False,
     }
+    if vtk is not None:
+        from jaxbreak.io.geometry import scene_geometry
+        from jaxbreak.io.vtk import write_vtk_runs
+        write_vtk_runs(vtk, res.frames, scene_geometry(scene), final=final)
+        out["vtk"] = vtk
     if return_states:
         return out, final, rec
     return out

@@ -108,7 +108,10 @@ def _charge(opts: ShatterOptions, rng):
     return pos
 
 
-def run_shatter(opts: ShatterOptions, *, output: str | None = None, png: str | None = None, progress=None) -> dict:
+def run_shatter(opts: ShatterOptions, *, output: str | None = None, png: str | None = None, progress=None,
+                vtk: str | None = None) -> dict:
+    """Run the shatter test; ``output``: HDF5 result file, ``png``: snapshot, ``vtk``: folder
+    for a ParaView time series (:func:`jaxbreak.io.vtk.write_vtk`, a frame per chunk)."""
     from jaxbreak.core.quaternion import random_np
 
     t0 = time.perf_counter()
@@ -158,5 +161,9 @@ def run_shatter(opts: ShatterOptions, *, output: str | None = None, png: str | N
     if png is not None:
         snapshot_png(png, final.position, final.mass, final.alive, title=f"shatter t = {float(final.time):.3f} s",
                      mass_max=opts.density * scene.shapes[0].volume)
+    if vtk is not None:
+        from jaxbreak.io.geometry import scene_geometry
+        from jaxbreak.io.vtk import write_vtk_runs
+        write_vtk_runs(vtk, res.frames, scene_geometry(scene), final=res.state)
     summary["_result"] = res
     return summary
