@@ -114,6 +114,13 @@ def _dataset(group, name, data, unit):
     return ds
 
 
+def _summary_units(key: str) -> str:
+    """Summary values spell their unit in their key (``drop_height_m``); one without a unit
+    suffix is a count or a fraction ("1")."""
+    unit = units_for(key)
+    return "1" if unit == "unknown" else unit
+
+
 def _write_summary(group, summary: dict) -> None:
     import h5py
 
@@ -133,9 +140,9 @@ def _write_summary(group, summary: dict) -> None:
             if flat is None:   # ragged or mixed: keep it exactly, as JSON text
                 ds = group.create_dataset(name, data=json.dumps(v), dtype=h5py.string_dtype())
                 ds.attrs["encoding"] = "json"
-                ds.attrs["units"] = units_for(k)
+                ds.attrs["units"] = _summary_units(k)
             else:
-                _dataset(group, name, flat, units_for(k)).attrs["list"] = True
+                _dataset(group, name, flat, _summary_units(k)).attrs["list"] = True
         else:
             group.attrs[name] = json.dumps(v)
 
