@@ -11,7 +11,26 @@ import sys
 __all__ = ["main"]
 
 
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Every option's help ends with its default (one given in the help text is kept)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if (not action.option_strings or action.default is argparse.SUPPRESS or action.required
+                or "%(default)" in text or "(default" in text):
+            return text
+        if isinstance(action, argparse._StoreTrueAction):
+            return f"{text} (default: off)"
+        if action.default is None or action.default == []:
+            return f"{text} (default: none)"
+        return f"{text} (default: %(default)s)"
+
+
 class _Parser(argparse.ArgumentParser):
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", _HelpFormatter)
+        super().__init__(*args, **kwargs)
+
     def error(self, message):  # one line, exit 2 (argparse prints usage + message otherwise)
         sys.stderr.write(f"jaxbreak: error: {message}\n")
         raise SystemExit(2)
@@ -24,25 +43,41 @@ def _positive_int(text):
     return v
 
 
+def _default(options, name):
+    """The default of field ``name`` of an options dataclass: the one source of defaults."""
+    return options.__dataclass_fields__[name].default
+
+
+_JSON_HELP = "print the summary as JSON (stdout holds nothing else)"
+_DTYPE_HELP = "floating-point precision of the simulation"
+_SEED_HELP = "random seed (orientations, breakage draws)"
+
+
 def _add_drop(sub):
+    from jaxbreak.scenes.drop import DropOptions as O
+
     p = sub.add_parser("drop", help="single-particle drop test on a steel plate")
-    p.add_argument("--shape", default="sphere", help="sphere | uvsphere | FILE (mesh read by trimesh)")
-    p.add_argument("--resolution", type=int, default=18, help="UV-sphere resolution (both axes)")
-    p.add_argument("--diameter", type=float, default=0.040, help="particle diameter [m]")
-    p.add_argument("--density", type=float, default=1455.0, help="particle density [kg/m^3]")
-    p.add_argument("--velocity", type=float, default=5.0, help="impact velocity [m/s]")
-    p.add_argument("--contact", choices=["hooke", "hertz"], default="hooke")
-    p.add_argument("--restitution", type=float, default=0.43)
-    p.add_argument("--stiffness", type=float, default=1e6, help="Hooke normal stiffness [N/m]")
-    p.add_argument("--friction", type=float, default=0.839)
-    p.add_argument("--rolling-friction", type=float, default=0.0)
+    p.add_argument("--shape", default=_default(O, "shape"), help="sphere | uvsphere | FILE (mesh read by trimesh)")
+    p.add_argument("--resolution", type=int, default=_default(O, "resolution"), help="UV-sphere resolution (both axes)")
+    p.add_argument("--diameter", type=float, default=_default(O, "diameter"), help="particle diameter [m]")
+    p.add_argument("--density", type=float, default=_default(O, "density"), help="particle density [kg/m^3]")
+    p.add_argument("--velocity", type=float, default=_default(O, "velocity"), help="impact velocity [m/s]")
+    p.add_argument("--contact", choices=["hooke", "hertz"], default=_default(O, "contact"), help="contact law")
+    p.add_argument("--restitution", type=float, default=_default(O, "restitution"),
+                   help="coefficient of restitution particle-plate [1]")
+    p.add_argument("--stiffness", type=float, default=_default(O, "stiffness"), help="Hooke normal stiffness [N/m]")
+    p.add_argument("--friction", type=float, default=_default(O, "friction"), help="sliding friction coefficient [1]")
+    p.add_argument("--rolling-friction", type=float, default=_default(O, "rolling_friction"),
+                   help="rolling friction coefficient [1]")
     p.add_argument("--no-tension", action="store_true", help="Hooke: the dashpot may not pull")
-    p.add_argument("--dt", type=float, default=None, help="time step [s] (default: contact time / 1000)")
-    p.add_argument("--dtype", choices=["float32", "float64"], default="float32")
-    p.add_argument("--orientations", type=_positive_int, default=1, help="random orientations (one vmapped batch)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--no-gravity", action="store_true")
-    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--dt", type=float, default=_default(O, "dt"),
+                   help=f"time step [s] (default: contact time / {_default(O, 'steps_per_contact')})")
+    p.add_argument("--dtype", choices=["float32", "float64"], default=_default(O, "dtype"), help=_DTYPE_HELP)
+    p.add_argument("--orientations", type=_positive_int, default=_default(O, "orientations"),
+                   help="random orientations (one vmapped batch)")
+    p.add_argument("--seed", type=int, default=_default(O, "seed"), help=_SEED_HELP)
+    p.add_argument("--no-gravity", action="store_true", help="switch gravity off (-9.81 m/s^2 along z otherwise)")
+    p.add_argument("--json", action="store_true", help=_JSON_HELP)
     p.add_argument("--vtk", default=None, metavar="DIR", help=_VTK_HELP)
     p.set_defaults(func=_run_drop)
 
@@ -73,7 +108,11 @@ def _print(summary, as_json):
 
 
 def build_parser():
+    from jaxbreak.core.version import VERSION
+
     parser = _Parser(prog="python -m jaxbreak", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"jaxbreak {VERSION}",
+                        help="print the package version and exit")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     _add_drop(sub)
     for extra in _EXTRA_COMMANDS:
@@ -82,23 +121,30 @@ def build_parser():
 
 
 def _add_impact25(sub):
+    from jaxbreak.scenes.impact25 import ImpactOptions as O
+
     p = sub.add_parser("impact25", help="25 identical sinter particles hit a steel plate and break (paper Fig. 4)")
-    p.add_argument("--velocity", type=float, default=10.0, help="impact velocity [m/s]")
-    p.add_argument("--replicates", type=_positive_int, default=1, help="independent runs (one vmapped batch)")
-    p.add_argument("--model", default=None, help="breakage model JSON (default: the embedded illustrative example)")
-    p.add_argument("--particles", type=_positive_int, default=25)
-    p.add_argument("--resolution", type=_positive_int, default=18, help="UV-sphere resolution of the parent")
-    p.add_argument("--levels", type=_positive_int, default=1, help="breakage levels L (multiple breakage)")
-    p.add_argument("--delay", type=_positive_int, default=75, help="breakage delay [steps]")
-    p.add_argument("--stiffness", type=float, default=1e6, help="Hooke normal stiffness [N/m]")
-    p.add_argument("--dt", type=float, default=None)
-    p.add_argument("--dtype", choices=["float32", "float64"], default="float32")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--offset", type=float, default=0.0, help="explosion offset [m]")
-    p.add_argument("--capacity", type=_positive_int, default=None,
+    p.add_argument("--velocity", type=float, default=_default(O, "velocity"), help="impact velocity [m/s]")
+    p.add_argument("--replicates", type=_positive_int, default=_default(O, "replicates"),
+                   help="independent runs (one vmapped batch)")
+    p.add_argument("--model", default=_default(O, "model"),
+                   help="breakage model JSON (none: the embedded illustrative example)")
+    p.add_argument("--particles", type=_positive_int, default=_default(O, "n_particles"), help="number of particles")
+    p.add_argument("--resolution", type=_positive_int, default=_default(O, "resolution"),
+                   help="UV-sphere resolution of the parent")
+    p.add_argument("--levels", type=_positive_int, default=_default(O, "levels"),
+                   help="breakage levels L (multiple breakage)")
+    p.add_argument("--delay", type=_positive_int, default=_default(O, "delay"), help="breakage delay [steps]")
+    p.add_argument("--stiffness", type=float, default=_default(O, "stiffness"), help="Hooke normal stiffness [N/m]")
+    p.add_argument("--dt", type=float, default=_default(O, "dt"),
+                   help="time step [s] (default: the largest the time-step check allows, at most 5e-6)")
+    p.add_argument("--dtype", choices=["float32", "float64"], default=_default(O, "dtype"), help=_DTYPE_HELP)
+    p.add_argument("--seed", type=int, default=_default(O, "seed"), help=_SEED_HELP)
+    p.add_argument("--offset", type=float, default=_default(O, "explosion_offset"), help="explosion offset [m]")
+    p.add_argument("--capacity", type=_positive_int, default=_default(O, "capacity"),
                    help="fixed number of particle slots (default: grown on demand from the expected fragments)")
     p.add_argument("--out", default=None, help="write the summary JSON here (atomically)")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help=_JSON_HELP)
     p.add_argument("--vtk", default=None, metavar="DIR", help=_VTK_HELP)
     p.set_defaults(func=_run_impact25)
 
@@ -122,30 +168,38 @@ def _add_patterns(sub):
 
     p = sub.add_parser("patterns", help="build a Voronoi breakage-pattern library (HDF5 + picture like Fig. 2)")
     add_cli_arguments(p)
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help=_JSON_HELP)
     p.set_defaults(func=lambda args: __import__("jaxbreak.cli.patterns", fromlist=["run_cli"]).run_cli(args))
 
 
 def _add_shatter(sub):
+    from jaxbreak.scenes.shatter import ShatterOptions as O
+
     p = sub.add_parser("shatter", help="the paper's shatter test: ~160 sinter particles dropped 3.8 m onto a steel plate")
-    p.add_argument("--particles", type=_positive_int, default=160)
-    p.add_argument("--height", type=float, default=3.8, help="drop height [m] (the fall is integrated analytically)")
-    p.add_argument("--duration", type=float, default=0.01, help="simulated time after the impact [s]")
-    p.add_argument("--resolution", type=_positive_int, default=8, help="UV-sphere resolution (paper: 18)")
-    p.add_argument("--no-breakage", action="store_true")
-    p.add_argument("--no-particle-contact", action="store_true")
+    p.add_argument("--particles", type=_positive_int, default=_default(O, "n_particles"), help="number of particles")
+    p.add_argument("--height", type=float, default=_default(O, "height"),
+                   help="drop height [m] (the fall is integrated analytically)")
+    p.add_argument("--duration", type=float, default=_default(O, "duration"),
+                   help="simulated time after the impact [s] (the charge's top layer lands after about 0.02 s)")
+    p.add_argument("--resolution", type=_positive_int, default=_default(O, "resolution"),
+                   help="UV-sphere resolution (paper: 18)")
+    p.add_argument("--no-breakage", action="store_true", help="switch breakage off")
+    p.add_argument("--no-particle-contact", action="store_true", help="switch particle-particle contacts off")
     p.add_argument("--exact-polyhedra", action="store_true", help="exact SAT for polyhedron pairs (slow)")
-    p.add_argument("--levels", type=_positive_int, default=1)
-    p.add_argument("--stiffness", type=float, default=1e6)
-    p.add_argument("--dt", type=float, default=None)
-    p.add_argument("--dtype", choices=["float32", "float64"], default="float32")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--model", default=None, help="breakage model JSON")
-    p.add_argument("--capacity", type=_positive_int, default=None,
+    p.add_argument("--levels", type=_positive_int, default=_default(O, "levels"),
+                   help="breakage levels L (multiple breakage)")
+    p.add_argument("--stiffness", type=float, default=_default(O, "stiffness"), help="Hooke normal stiffness [N/m]")
+    p.add_argument("--dt", type=float, default=_default(O, "dt"),
+                   help="time step [s] (default: the largest the time-step check allows, at most 5e-6)")
+    p.add_argument("--dtype", choices=["float32", "float64"], default=_default(O, "dtype"), help=_DTYPE_HELP)
+    p.add_argument("--seed", type=int, default=_default(O, "seed"), help=_SEED_HELP)
+    p.add_argument("--model", default=_default(O, "model"),
+                   help="breakage model JSON (none: the embedded illustrative example)")
+    p.add_argument("--capacity", type=_positive_int, default=_default(O, "capacity"),
                    help="fixed number of particle slots (default: grown on demand from the expected fragments)")
-    p.add_argument("--out", default="shatter.h5", help="HDF5 result file")
+    p.add_argument("--out", default="shatter.h5", help="HDF5 result file (docs/results_format.md)")
     p.add_argument("--png", default="shatter.png", help="snapshot coloured by particle mass")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help=_JSON_HELP)
     p.add_argument("--vtk", default=None, metavar="DIR", help=_VTK_HELP)
     p.set_defaults(func=_run_shatter)
 
@@ -165,18 +219,23 @@ def _run_shatter(args):
 
 
 def _add_chute(sub):
+    from jaxbreak.scenes.chute import ChuteOptions as O
+
     p = sub.add_parser("chute", help="belt conveyor discharging through a transfer chute onto a lower belt")
-    p.add_argument("--mass-flow", type=float, default=10.0, help="feed [kg/s]")
-    p.add_argument("--duration", type=float, default=1.0, help="simulated time [s]")
-    p.add_argument("--shape", choices=["sphere", "uvsphere"], default="sphere")
-    p.add_argument("--resolution", type=_positive_int, default=8)
-    p.add_argument("--stl", action="append", default=[], help="the user's own chute mesh (repeatable)")
-    p.add_argument("--dt", type=float, default=None)
-    p.add_argument("--dtype", choices=["float32", "float64"], default="float32")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default="chute.h5")
-    p.add_argument("--png", default="chute.png")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--mass-flow", type=float, default=_default(O, "mass_flow"), help="feed [kg/s]")
+    p.add_argument("--duration", type=float, default=_default(O, "duration"), help="simulated time [s]")
+    p.add_argument("--shape", choices=["sphere", "uvsphere"], default=_default(O, "shape"), help="particle shape")
+    p.add_argument("--resolution", type=_positive_int, default=_default(O, "resolution"),
+                   help="UV-sphere resolution (with --shape uvsphere)")
+    p.add_argument("--stl", action="append", default=[],
+                   help="the user's own chute mesh FILE (repeatable; none: the generated chute)")
+    p.add_argument("--dt", type=float, default=_default(O, "dt"),
+                   help="time step [s] (default: the largest the time-step check allows, at most 5e-6)")
+    p.add_argument("--dtype", choices=["float32", "float64"], default=_default(O, "dtype"), help=_DTYPE_HELP)
+    p.add_argument("--seed", type=int, default=_default(O, "seed"), help=_SEED_HELP)
+    p.add_argument("--out", default="chute.h5", help="HDF5 result file (docs/results_format.md)")
+    p.add_argument("--png", default="chute.png", help="snapshot coloured by particle mass")
+    p.add_argument("--json", action="store_true", help=_JSON_HELP)
     p.add_argument("--vtk", default=None, metavar="DIR", help=_VTK_HELP)
     p.set_defaults(func=_run_chute)
 
@@ -194,13 +253,17 @@ def _run_chute(args):
 
 
 def _add_bench(sub):
+    from jaxbreak.scenes.bench import BenchOptions as O
+
     p = sub.add_parser("bench", help="throughput benchmark (the scene run with LIGGGHTS/Yade in benchmarks/peers)")
-    p.add_argument("--n", type=_positive_int, default=8000)
-    p.add_argument("--steps", type=_positive_int, default=1000)
-    p.add_argument("--shape", choices=["sphere", "fragment", "uvsphere"], default="sphere")
-    p.add_argument("--dtype", choices=["float32", "float64"], default="float32")
-    p.add_argument("--repeats", type=_positive_int, default=3)
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--n", type=_positive_int, default=_default(O, "n"), help="number of particles")
+    p.add_argument("--steps", type=_positive_int, default=_default(O, "steps"), help="time steps per repeat")
+    p.add_argument("--shape", choices=["sphere", "fragment", "uvsphere"], default=_default(O, "shape"),
+                   help="particle shape")
+    p.add_argument("--dtype", choices=["float32", "float64"], default=_default(O, "dtype"), help=_DTYPE_HELP)
+    p.add_argument("--repeats", type=_positive_int, default=_default(O, "repeats"),
+                   help="timed repeats (the median is reported)")
+    p.add_argument("--json", action="store_true", help=_JSON_HELP)
     p.set_defaults(func=_run_bench)
 
 
