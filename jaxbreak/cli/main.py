@@ -101,10 +101,9 @@ def _print(summary, as_json):
         from jaxbreak.io.results import jsonable
         print(json.dumps(jsonable(summary), indent=2))
         return
-    for k, v in summary.items():
-        if isinstance(v, float):
-            v = f"{v:.6g}"
-        print(f"{k:36s} {v}")
+    from jaxbreak.cli.output import format_summary
+
+    print(format_summary(summary))
 
 
 def build_parser():
@@ -144,6 +143,9 @@ def _add_impact25(sub):
     p.add_argument("--capacity", type=_positive_int, default=_default(O, "capacity"),
                    help="fixed number of particle slots (default: grown on demand from the expected fragments)")
     p.add_argument("--out", default=None, help="write the summary JSON here (atomically)")
+    p.add_argument("--png", default=None, metavar="FILE",
+                   help="PSD bar chart: mass fraction per size class, mean ± std over replicates, the model beside it")
+    p.add_argument("--csv", default=None, metavar="FILE", help=_CSV_HELP)
     p.add_argument("--json", action="store_true", help=_JSON_HELP)
     p.add_argument("--vtk", default=None, metavar="DIR", help=_VTK_HELP)
     p.set_defaults(func=_run_impact25)
@@ -157,6 +159,9 @@ def _run_impact25(args):
         velocity=args.velocity, replicates=args.replicates, model=args.model, n_particles=args.particles,
         resolution=args.resolution, levels=args.levels, delay=args.delay, stiffness=args.stiffness, dt=args.dt,
         dtype=args.dtype, seed=args.seed, explosion_offset=args.offset, capacity=args.capacity), vtk=args.vtk)
+    from jaxbreak.cli.output import write_psd_outputs
+
+    out.update(write_psd_outputs(out, png=args.png, csv=args.csv, title=f"impact25, v = {args.velocity:g} m/s"))
     if args.out:
         from jaxbreak.io.results import write_json
         write_json(args.out, out)
@@ -198,7 +203,9 @@ def _add_shatter(sub):
     p.add_argument("--capacity", type=_positive_int, default=_default(O, "capacity"),
                    help="fixed number of particle slots (default: grown on demand from the expected fragments)")
     p.add_argument("--out", default="shatter.h5", help="HDF5 result file (docs/results_format.md)")
-    p.add_argument("--png", default="shatter.png", help="snapshot coloured by particle mass")
+    p.add_argument("--png", default="shatter.png",
+                   help="snapshot coloured by particle mass, and the PSD bar chart beside it (NAME_psd.png)")
+    p.add_argument("--csv", default=None, metavar="FILE", help=_CSV_HELP)
     p.add_argument("--json", action="store_true", help=_JSON_HELP)
     p.add_argument("--vtk", default=None, metavar="DIR", help=_VTK_HELP)
     p.set_defaults(func=_run_shatter)
@@ -215,6 +222,10 @@ def _run_shatter(args):
         exact_polyhedra=args.exact_polyhedra, capacity=args.capacity), output=args.out, png=args.png, vtk=args.vtk)
     out.pop("_result", None)
     out.update(output=args.out, png=args.png, vtk=args.vtk)
+    from jaxbreak.cli.output import psd_png_beside, write_psd_outputs
+
+    out.update(write_psd_outputs(out, png=psd_png_beside(args.png) if "psd" in out else None, csv=args.csv,
+                                 title=f"shatter, {args.particles} particles, {args.height:g} m"))
     return out
 
 
@@ -234,7 +245,9 @@ def _add_chute(sub):
     p.add_argument("--dtype", choices=["float32", "float64"], default=_default(O, "dtype"), help=_DTYPE_HELP)
     p.add_argument("--seed", type=int, default=_default(O, "seed"), help=_SEED_HELP)
     p.add_argument("--out", default="chute.h5", help="HDF5 result file (docs/results_format.md)")
-    p.add_argument("--png", default="chute.png", help="snapshot coloured by particle mass")
+    p.add_argument("--png", default="chute.png",
+                   help="snapshot coloured by particle mass, and the feed PSD chart beside it (NAME_psd.png)")
+    p.add_argument("--csv", default=None, metavar="FILE", help=_CSV_HELP)
     p.add_argument("--json", action="store_true", help=_JSON_HELP)
     p.add_argument("--vtk", default=None, metavar="DIR", help=_VTK_HELP)
     p.set_defaults(func=_run_chute)
@@ -249,6 +262,9 @@ def _run_chute(args):
                                  dtype=args.dtype, seed=args.seed), output=args.out, png=args.png, vtk=args.vtk)
     out.pop("_result", None)
     out.update(output=args.out, png=args.png, vtk=args.vtk)
+    from jaxbreak.cli.output import psd_png_beside, write_psd_outputs
+
+    out.update(write_psd_outputs(out, png=psd_png_beside(args.png), csv=args.csv, title="chute feed"))
     return out
 
 
@@ -274,6 +290,7 @@ def _run_bench(args):
     return run_bench(BenchOptions(n=args.n, steps=args.steps, shape=args.shape, dtype=args.dtype, repeats=args.repeats))
 
 
+_CSV_HELP = "write the PSD (mass fraction per size class, std, expected, per replicate) as CSV here"
 _VTK_HELP = ("write a ParaView time series into folder DIR (made if missing): particles.pvd (polyhedra), "
              "spheres.pvd (points with a radius), walls.vtu")
 

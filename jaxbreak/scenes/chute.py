@@ -161,6 +161,7 @@ def run_chute(opts: ChuteOptions, *, output: str | None = None, png: str | None 
                "shape": opts.shape, "dtype": opts.dtype,
                "psd_feed_mass_fractions": {f"{int(d * 1000)} mm": float(m[sid == k].sum() / m.sum())
                                            for k, d in enumerate(TABLE5_CHUTE)},
+               "psd_target_mass_fractions": {f"{int(d * 1000)} mm": f for d, f in TABLE5_CHUTE.items()},
                "mass_on_lower_belt_kg": float(m[on_lower].sum()),
                "kinetic_energy_final_J": float(res.records["kinetic_energy"][-1]),
                "n_walls": len(scene.walls), "patterns_s": 0.0, "compile_s": res.timings["compile_s"],

@@ -155,6 +155,10 @@ def run_shatter(opts: ShatterOptions, *, output: str | None = None, png: str | N
     if opts.breakage:
         psd = psd_fractions(np.asarray(res.records["class_mass"])[-1])
         summary["psd"] = dict(zip(scene.class_names, psd.tolist()))
+        from jaxbreak.breakage.model import probabilities_at
+        probs = np.asarray(probabilities_at(scene.breakage.model, 9.81 * opts.height)).reshape(-1)
+        if len(probs) == len(scene.class_names):     # a single impact's expected PSD at E = g h
+            summary["model_probabilities_at_energy"] = dict(zip(scene.class_names, probs.tolist()))
     if output is not None:
         from jaxbreak.io.results import write_result
         write_result(output, res, summary=summary, scene=scene)
