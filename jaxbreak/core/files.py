@@ -237,7 +237,7 @@ def atomic_hdf5(path):
 
     output_folder(path)            # a missing folder fails before the file is built
     buf = io.BytesIO()
-    with h5py.File(buf, "w") as h5:
+    with h5py.File(buf, "w", track_order=True) as h5:
         yield h5
     write_bytes_atomic(path, buf.getbuffer())
 

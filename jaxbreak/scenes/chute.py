@@ -144,7 +144,10 @@ def feed_train(opts: ChuteOptions, shapes, rng):
     return np.array(pos), np.array(out_ids)
 
 
-def run_chute(opts: ChuteOptions, *, output: str | None = None, png: str | None = None, progress=None) -> dict:
+def run_chute(opts: ChuteOptions, *, output: str | None = None, png: str | None = None, progress=None,
+              vtk: str | None = None) -> dict:
+    """Run the chute; ``output``: HDF5 result file, ``png``: snapshot, ``vtk``: folder for a
+    ParaView time series (:func:`jaxbreak.io.vtk.write_vtk`, a frame per chunk)."""
     check_outputs({"output": output, "png": png})   # before any work
     scene = chute_scene(opts)
     rng = np.random.default_rng(opts.seed)
@@ -163,6 +166,7 @@ def run_chute(opts: ChuteOptions, *, output: str | None = None, png: str | None 
                "shape": opts.shape, "dtype": opts.dtype,
                "psd_feed_mass_fractions": {f"{int(d * 1000)} mm": float(m[sid == k].sum() / m.sum())
                                            for k, d in enumerate(TABLE5_CHUTE)},
+               "psd_target_mass_fractions": {f"{int(d * 1000)} mm": f for d, f in TABLE5_CHUTE.items()},
                "mass_on_lower_belt_kg": float(m[on_lower].sum()),
                "kinetic_energy_final_J": float(res.records["kinetic_energy"][-1]),
                "n_walls": len(scene.walls), "patterns_s": 0.0, "compile_s": res.timings["compile_s"],
@@ -172,5 +176,9 @@ def run_chute(opts: ChuteOptions, *, output: str | None = None, png: str | None 
         write_result(output, res, summary=summary, scene=scene)
     if png is not None:
         snapshot_png(png, final.position, final.mass, final.alive, title=f"chute t = {float(final.time):.2f} s")
+    if vtk is not None:
+        from jaxbreak.io.geometry import scene_geometry
+        from jaxbreak.io.vtk import write_vtk_runs
+        write_vtk_runs(vtk, res.frames, scene_geometry(scene), final=res.state)
     summary["_result"] = res
     return summary

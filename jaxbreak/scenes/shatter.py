@@ -112,7 +112,10 @@ def _charge(opts: ShatterOptions, rng):
     return pos
 
 
-def run_shatter(opts: ShatterOptions, *, output: str | None = None, png: str | None = None, progress=None) -> dict:
+def run_shatter(opts: ShatterOptions, *, output: str | None = None, png: str | None = None, progress=None,
+                vtk: str | None = None) -> dict:
+    """Run the shatter test; ``output``: HDF5 result file, ``png``: snapshot, ``vtk``: folder
+    for a ParaView time series (:func:`jaxbreak.io.vtk.write_vtk`, a frame per chunk)."""
     from jaxbreak.core.quaternion import random_np
 
     check_outputs({"output": output, "png": png})   # before any work
@@ -160,11 +163,19 @@ def run_shatter(opts: ShatterOptions, *, output: str | None = None, png: str | N
     if opts.breakage:
         psd = psd_fractions(np.asarray(res.records["class_mass"])[-1])
         summary["psd"] = dict(zip(scene.class_names, psd.tolist()))
+        from jaxbreak.breakage.model import probabilities_at
+        probs = np.asarray(probabilities_at(scene.breakage.model, 9.81 * opts.height)).reshape(-1)
+        if len(probs) == len(scene.class_names):     # a single impact's expected PSD at E = g h
+            summary["model_probabilities_at_energy"] = dict(zip(scene.class_names, probs.tolist()))
     if output is not None:
         from jaxbreak.io.results import write_result
         write_result(output, res, summary=summary, scene=scene)
     if png is not None:
         snapshot_png(png, final.position, final.mass, final.alive, title=f"shatter t = {float(final.time):.3f} s",
                      mass_max=opts.density * scene.shapes[0].volume)
+    if vtk is not None:
+        from jaxbreak.io.geometry import scene_geometry
+        from jaxbreak.io.vtk import write_vtk_runs
+        write_vtk_runs(vtk, res.frames, scene_geometry(scene), final=res.state)
     summary["_result"] = res
     return summary

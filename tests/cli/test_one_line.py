@@ -34,7 +34,8 @@ def test_ctrl_c_exits_130_with_one_line(module, argv, wait, tmp_path):
     out, err = proc.communicate(timeout=60)
     prog = "jaxbreak " + argv[0] if module == "jaxbreak" else module
     assert proc.returncode == 130, (proc.returncode, err)
-    assert err.strip().splitlines() == [f"{prog}: interrupted"], err
+    # the subcommand is named once its options are parsed; a busy machine may interrupt earlier
+    assert err.strip().splitlines() in ([f"{prog}: interrupted"], [f"{prog.split()[0]}: interrupted"]), err
     assert "Traceback" not in out + err
     assert os.listdir(tmp_path) == []    # nothing half written left behind
 
