@@ -87,6 +87,60 @@ def part_b(resolution=18, n=25):
             "bucketed_ms": bucketed * 1e3, "padded_ms": padded * 1e3}
 
 
+def part_d(n=40, steps=800):
+    """A breaking charge (the shatter test with ``n`` particles, ``steps`` steps after the
+    first impact): the pair stage by size class against one padded evaluation, and the
+    cost of each stage of its step."""
+    import jax
+
+    from jaxbreak.broadphase.contact_lists import broad_phase
+    from jaxbreak.core.quaternion import random_np
+    from jaxbreak.scenes.shatter import ShatterOptions, _charge, shatter_scene
+    from jaxbreak.step.forces import Forces, particle_geometry
+    from jaxbreak.step.pairs import pair_stage
+    from jaxbreak.step.walls import wall_stage
+    from jaxbreak.world.state import capacity_bucket
+
+    opts = ShatterOptions(n_particles=n)
+    scene, _ = shatter_scene(opts)
+    rng = np.random.default_rng(0)
+    pos = _charge(opts, rng)
+    v = math.sqrt(2 * 9.81 * opts.height)
+    state = scene.make_state(capacity=len(pos), position=pos, velocity=[0, 0, -v], orientation=random_np(rng, len(pos)))
+    initial = capacity_bucket(math.ceil(1.25 * n * scene.breakage.expected_fragments(9.81 * opts.height)))
+    res = simulate(scene, state, steps, chunk_steps=200, initial_capacity=initial)
+    st, pairs, cfg, params = res.state, res.pairs, res.config, scene.params()
+    padded = dataclasses.replace(cfg, pair_buckets=None, pair_capacity=None)
+
+    def timed(fn, *args):
+        jf = jax.jit(fn)
+        return median_time(lambda: jax.block_until_ready(jf(*args)), repeats=7)[1] * 1e3
+
+    def pairs_only(c):
+        return lambda p, s, pr: pair_stage(c, p, s, particle_geometry(c, p, s), pr, Forces.zeros(s))[0].force
+
+    def rebuild(p, s, pr):   # a forced neighbour-list rebuild (as after every breakage event)
+        stale = dataclasses.replace(pr, nbrs=dataclasses.replace(pr.nbrs, ref_alive=~pr.nbrs.ref_alive))
+        return broad_phase(cfg, p, s, particle_geometry(cfg, p, s), stale).spring
+
+    stages = {
+        "broad phase, no rebuild": timed(lambda p, s, pr: broad_phase(cfg, p, s, particle_geometry(cfg, p, s), pr).spring,
+                                         params, st, pairs),
+        "broad phase, rebuild": timed(rebuild, params, st, pairs),
+        "walls": timed(lambda p, s, pr: wall_stage(cfg, p, s, particle_geometry(cfg, p, s), pr,
+                                                   Forces.zeros(s))[0].force, params, st, pairs),
+        "pairs by size class": timed(pairs_only(cfg), params, st, pairs),
+        "pairs, one padded table": timed(pairs_only(padded), params, st, pairs),
+        "whole step (run_steps, 20 steps)": per_step(cfg, params, st, steps=20) * 1e3,
+    }
+    rebuilds = int(st.step) and float(pairs.nbrs.build_count) / float(st.step)
+    return {"alive": int(st.alive.sum()), "capacity": st.capacity, "events": int(st.breakage_events),
+            "neighbors_K": int(pairs.nbrs.idx.shape[1]), "active_pairs": int(pairs.max_active),
+            "pair_buckets": [list(b) for b in cfg.pair_buckets], "pair_capacity": list(cfg.pair_capacity),
+            "rebuilds_per_step": rebuilds, "stages_ms": stages, "timings": res.timings,
+            "reallocations": res.reallocations}
+
+
 def _command(args, env, timeout):
     t0 = time.perf_counter()
     try:
@@ -105,7 +159,8 @@ def _command(args, env, timeout):
     return {"wall_s": wall, **{k: summary[k] for k in keep if k in summary}}
 
 
-def part_c(shatter_timeout):
+def part_c(shatter_timeout, only=None):
+    """End-to-end rows keyed (command, cold|warm); ``only``: the command names to run."""
     rows = {}
     cache = tempfile.mkdtemp(prefix="jaxbreak-bench-cache-")
     env = dict(os.environ, JAXBREAK_CACHE_DIR=os.path.join(cache, "p"), JAXBREAK_COMPILE_CACHE_DIR=os.path.join(cache, "x"))
@@ -114,6 +169,8 @@ def part_c(shatter_timeout):
                                                                                                  "40"], 900),
                                 ("shatter", ["shatter", "--out", os.path.join(out, "s.h5"), "--png",
                                              os.path.join(out, "s.png")], shatter_timeout)):
+        if only is not None and name not in only:
+            continue
         for temp in ("cold", "warm"):
             if name == "shatter" and temp == "warm" and rows.get(("shatter", "cold"), {}).get("timeout"):
                 continue
@@ -129,20 +186,44 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--skip-e2e", action="store_true")
     ap.add_argument("--shatter-timeout", type=float, default=900)
+    ap.add_argument("--parts", default="a,b,c,d",
+                    help="parts to run (others are kept from benchmarks/capacity_results.json); c may be "
+                         "limited to commands: c:shatter")
     args = ap.parse_args()
-    a = part_a()
-    print("a", a, flush=True)
-    b = part_b()
-    print("b", b, flush=True)
-    c = {} if args.skip_e2e else part_c(args.shatter_timeout)
-    with open(os.path.join(HERE, "capacity_results.json"), "w") as fh:
-        json.dump({"machine": machine(), "a": a, "b": b, "c": {f"{k[0]} ({k[1]})": v for k, v in c.items()}}, fh,
+    parts = args.parts.split(",")
+    path = os.path.join(HERE, "capacity_results.json")
+    prev = json.load(open(path)) if os.path.exists(path) else {}
+    kept = []
+
+    def run(name, fn):
+        if name in parts:
+            out = fn()
+            print(name, out, flush=True)
+            return out
+        kept.append(name)
+        return prev.get(name)
+
+    a = run("a", part_a)
+    b = run("b", part_b)
+    d = run("d", part_d)
+    only = [p.split(":", 1)[1] for p in parts if p.startswith("c:")]
+    c_prev = {tuple(k.rsplit(" (", 1)[0:1]) + (k.rsplit(" (", 1)[1].rstrip(")"),): v
+              for k, v in (prev.get("c") or {}).items()}
+    if args.skip_e2e or not any(p == "c" or p.startswith("c:") for p in parts):
+        c = c_prev
+        kept.append("c")
+    else:
+        c = dict(c_prev) if only else {}
+        c.update(part_c(args.shatter_timeout, only or None))
+    with open(path, "w") as fh:
+        json.dump({"machine": machine(), "a": a, "b": b, "d": d, "c": {f"{k[0]} ({k[1]})": v for k, v in c.items()}}, fh,
                   indent=1, default=str)
     base = a[0][1]
     lines = [
         "## Breakage scenes at the cost of their live particles",
         "",
-        f"`python benchmarks/bench_capacity.py` — one run, machine: {machine()}.",
+        f"`python benchmarks/bench_capacity.py` — one run, machine: {machine()}"
+        + (f" (parts {', '.join(kept)} kept from the previous run of the same script)." if kept else "."),
         "",
         "**(a) Cost per step against spare capacity** (25 resolution-8 parents before the impact, walls + breakage):",
         "",
@@ -157,6 +238,19 @@ def main():
         f"padded to the parent **{b['padded_ms']:.2f} ms** ({b['padded_ms'] / b['bucketed_ms']:.1f}x).",
         "",
     ]
+    lines += [] if d is None else [
+        f"**(d) A breaking charge** — the shatter test with 40 particles, 800 steps after the first impact "
+        f"({d['alive']} alive, {d['events']} breakage events, {d['capacity']} slots, neighbour-list width "
+        f"{d['neighbors_K']}, {d['active_pairs']} pairs with overlapping bounding spheres; pair size classes "
+        f"(V, F) {d['pair_buckets']} with capacities {d['pair_capacity']}; a list rebuild every "
+        f"{1 / max(d['rebuilds_per_step'], 1e-9):.0f} steps on average). Cost of each stage (ms, median):",
+        "",
+        "| stage | ms |",
+        "| --- | --- |",
+    ]
+    lines += [] if d is None else [f"| {k} | {v:.2f} |" for k, v in d["stages_ms"].items()]
+    lines += [] if d is None else ["", f"Pairs by size class against one padded table: "
+              f"{d['stages_ms']['pairs, one padded table'] / d['stages_ms']['pairs by size class']:.1f}x faster.", ""]
     if c:
         lines += ["**(c) End to end** (wall seconds of the command, cold = empty pattern and XLA caches):", "",
                   "| command | cache | wall s | patterns s | compile s | run s | slots (first → final) | events |",

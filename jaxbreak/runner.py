@@ -20,8 +20,8 @@ from typing import Callable
 import jax
 import numpy as np
 
-from jaxbreak.broadphase.contact_lists import (allocate_pairs, overflowed, reallocate_pairs, resize_pairs,
-                                              wall_capacity_for)
+from jaxbreak.broadphase.contact_lists import (allocate_pairs, overflowed, pair_capacity_for, reallocate_pairs,
+                                              resize_pairs, wall_capacity_for)
 from jaxbreak.core.errors import NONFINITE, ErrorCode, describe_errors
 from jaxbreak.core.validation import resolve_capacity
 from jaxbreak.io.results import write_result
@@ -253,6 +253,8 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
             wall_capacity = (wall_capacity,) * len(cfg.vertex_buckets)
         # not capped at C x P: the list length must not depend on the slots (growing runs)
         cfg = dataclasses.replace(cfg, wall_capacity=wall_capacity)
+    if cfg.pair_buckets is not None:   # polyhedron pairs by size class: capacities measured here
+        cfg = dataclasses.replace(cfg, pair_capacity=pair_capacity_for(cfg, params, state, pairs))
     chunk_steps = int(min(chunk_steps, max(n_steps, 1)))
     n_chunks = math.ceil(n_steps / chunk_steps) if n_steps else 0
     if sample_every is not None:
@@ -305,7 +307,14 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
             continue
         if pairs is not None and bool(overflowed(new_pairs)):
             # Re-run the chunk with a larger list: a missed contact is never silent.
-            pairs = reallocate_pairs(scene, params, state, new_pairs)  # its bits say what overflowed
+            pairs = reallocate_pairs(scene, params, state, new_pairs, start=pairs, end_state=new_state)
+            reallocations += 1
+            continue
+        if (new_bits & ErrorCode.PAIR_BUCKET_OVERFLOW) and cfg.pair_capacity is not None:
+            # a size class had more active pairs than its capacity: size every class for the
+            # chunk's end (fragments appearing), at least doubling the one that overflowed
+            cfg = dataclasses.replace(cfg, pair_capacity=_grown_wall_capacity(
+                cfg.pair_capacity, pair_capacity_for(cfg, params, new_state, new_pairs)))
             reallocations += 1
             continue
         if (new_bits & ErrorCode.SLOT_OVERFLOW) and slots.growing:

@@ -1,6 +1,6 @@
 """Contact lists: what the narrow phase evaluates, sized on the host and refreshed under jit.
 
-A half neighbour list (pair (i, j) in row min(i, j), :mod:`jaxbreak.broadphase.neighbors`)
+A half neighbour list (each pair once, in its owner's row: :mod:`jaxbreak.broadphase.neighbors`)
 gives the candidate pairs; :class:`PairState` carries it with the per-pair tangential
 springs, the compacted list of candidates whose bounding spheres overlap (the only pairs
 the narrow phase evaluates) and the particle-plane entries within reach of a plane.
@@ -28,7 +28,7 @@ from jaxbreak.core.validation import resolve_capacity
 from jaxbreak.physics.planes import plane_reach
 
 __all__ = ["PairState", "allocate_pairs", "reallocate_pairs", "overflowed", "broad_phase", "pair_entries",
-           "wall_capacity_for", "resize_pairs"]
+           "wall_capacity_for", "pair_capacity_for", "resize_pairs", "move_springs"]
 
 
 @jax.tree_util.register_dataclass
@@ -117,9 +117,16 @@ def _build_wall_list(params, pstate: PairState, position, radius, alive) -> Pair
                                nbrs=dataclasses.replace(pstate.nbrs, error=pstate.nbrs.error | bit))
 
 
-def reallocate_pairs(scene, params, state, old: PairState) -> PairState:
+def reallocate_pairs(scene, params, state, old: PairState, start: PairState | None = None,
+                     end_state=None) -> PairState:
     """After an overflow: twice the capacity that overflowed (neighbour list and cells, the
-    active-pair list or the wall list), the others kept at least as large as in ``old``."""
+    active-pair list or the wall list), the others kept at least as large as in ``old``.
+
+    ``state``/``start``: the chunk's first state and pairs (the chunk is re-run from them):
+    the list is built on ``state`` and ``start``'s springs (the contact history) are moved
+    into it.  ``end_state``: the state at the overflowed chunk's end; the neighbour-list
+    sizes measured there are used too, so a list that keeps growing (a charge breaking into
+    fragments) is re-allocated once, not doubled chunk after chunk (each size a compile)."""
     cfg = old.nbrs.config
     err = int(old.nbrs.error)
     grow_list = bool(err & (nb.OVERFLOW_BITS & ~(ErrorCode.CONTACT_OVERFLOW | ErrorCode.WALL_LIST_OVERFLOW)))
@@ -132,23 +139,50 @@ def reallocate_pairs(scene, params, state, old: PairState) -> PairState:
         m = slots.shape[0]
         return max(2 * m if err & bit else m, int(seen))
 
-    return allocate_pairs(scene, params, state, max_neighbors=k, cell_capacity=cells,
-                          active_capacity=grown(old.active_slots, old.max_active, ErrorCode.CONTACT_OVERFLOW),
-                          wall_capacity=grown(old.wall_slots, old.max_wall, ErrorCode.WALL_LIST_OVERFLOW))
+    if grow_list and end_state is not None:
+        # the sizes the end state needs (x the allocation's multiplier): a better guess than 2x
+        ahead = allocate_pairs(scene, params, end_state, max_neighbors=None, active_capacity=None, wall_capacity=None)
+        k = max(k, ahead.nbrs.config.max_neighbors)
+        if cells is not None and ahead.nbrs.config.method == "cell":
+            cells = max(cells, ahead.nbrs.config.cell_capacity)
+    new = allocate_pairs(scene, params, state, max_neighbors=k, cell_capacity=cells,
+                         active_capacity=grown(old.active_slots, old.max_active, ErrorCode.CONTACT_OVERFLOW),
+                         wall_capacity=grown(old.wall_slots, old.max_wall, ErrorCode.WALL_LIST_OVERFLOW))
+    if start is not None:
+        spring = move_springs(start.spring, start.partner, start.active_slots, new.nbrs.idx)
+        new = dataclasses.replace(new, spring=spring)
+    return new
 
 
 def overflowed(pstate: PairState):
     return nb.did_overflow(pstate.nbrs)
 
 
-def _rematch(spring, old_partner, new_idx, sentinel):
-    """Springs of the old rows moved to the same partners in the new rows (else zero)."""
-    # gather, not a batched (K x K) matmul: XLA CPU runs tiny batched matmuls very slowly
-    match = (old_partner[:, None, :] == new_idx[:, :, None]) & (new_idx[:, :, None] < sentinel)   # (C, K, K)
-    where = jnp.argmax(match, axis=2)
-    found = jnp.any(match, axis=2)
-    moved = jnp.take_along_axis(spring, where[..., None], axis=1)
-    return jnp.where(found[..., None], moved, 0)
+def move_springs(spring, partner, flat, new_idx):
+    """The springs of a list (``spring`` (C, K, 3), ``partner`` (C, K)) moved to the same
+    pairs of a new list ``new_idx`` (C, K'), any width; pairs not in the new list are
+    dropped (they were not touching: the new list holds every pair within reach).
+
+    ``flat`` (M,): the entries that can hold a spring (the active pairs evaluated at the
+    last step; the others are zero), or None for all C K.  A pair sits in the same row
+    (its owner's, :func:`~jaxbreak.broadphase.neighbors.owner_row`) of both lists, so each
+    spring is looked up in its own row of the new list:
+    M K' compares, not C K K' (50 M for 2 000 slots of 160 fragments' neighbours: the
+    cost of every rebuild of a breaking charge).
+    """
+    C, K = partner.shape
+    K_new = new_idx.shape[1]
+    if flat is None:
+        flat = jnp.arange(C * K, dtype=jnp.int32)
+    live = flat < C * K
+    f = jnp.minimum(flat, C * K - 1).astype(jnp.int32)
+    i = f // K
+    j = partner.reshape(-1)[f]
+    hit = new_idx[i] == j[:, None]                                              # (M, K')
+    found = live & (j < C) & jnp.any(hit, axis=1)
+    dest = jnp.where(found, i.astype(jnp.int32) * K_new + jnp.argmax(hit, axis=1).astype(jnp.int32), C * K_new)
+    moved = jnp.zeros((C * K_new, 3), spring.dtype).at[dest].set(spring.reshape(-1, 3)[f], mode="drop")
+    return moved.reshape(C, K_new, 3)
 
 
 def _bounding_overlap(idx, position, bounding_radius, alive):
@@ -184,11 +218,10 @@ def broad_phase(cfg, params, state, geo, pstate: PairState) -> PairState:
     """Rebuild the neighbour list if a particle moved more than skin/2 or ``alive``
     changed; on a rebuild, move the springs to their partners' new rows and re-select the
     particle-plane entries."""
-    C = state.capacity
     nbrs = nb.maybe_update(pstate.nbrs, state.position, geo.radius, state.alive)
 
     def rebuilt():
-        spring = _rematch(pstate.spring, pstate.partner, nbrs.idx, C)
+        spring = move_springs(pstate.spring, pstate.partner, pstate.active_slots, nbrs.idx)
         new = dataclasses.replace(pstate, nbrs=nbrs, spring=spring, partner=nbrs.idx)
         return _build_wall_list(params, new, state.position, geo.radius, state.alive)
 
@@ -218,6 +251,30 @@ def wall_capacity_for(cfg, params, state, *, multiplier: float = 1.5, bucket: in
     near = int(jnp.sum(plane_reach(params.walls, state.position, radius, alive, radius)))   # within 2 r
     n_live = int(jnp.sum(alive))
     return int(max(math.ceil(n_live / 8), math.ceil(multiplier * near), 1))
+
+
+def pair_capacity_for(cfg, params, state, pstate: PairState, *, multiplier: float = 1.25) -> tuple | None:
+    """Host: the capacities of the polyhedron-pair size classes (``cfg.pair_buckets``) for
+    ``state`` and its list: per class, the larger of N/16 (N alive particles; spare slots
+    change nothing), 8 and ``multiplier`` x its pairs whose bounding spheres overlap now, in
+    a size bucket (few distinct compiled steps).  None without pair classes.  The step
+    raises ``PAIR_BUCKET_OVERFLOW`` when a class has more; the runner grows and re-runs."""
+    if cfg.pair_buckets is None or pstate is None:
+        return None
+    from jaxbreak.world.state import capacity_bucket
+
+    shapes = params.shapes
+    idx = pstate.nbrs.idx
+    sid = state.shape_id
+    sid_j = pad_row(sid)[idx]
+    over = _bounding_overlap(idx, state.position, shapes.radius[sid], state.alive)
+    over = over & ~shapes.is_sphere[sid][:, None] & ~shapes.is_sphere[sid_j]
+    cls = jnp.maximum(shapes.pair_bucket[sid][:, None], shapes.pair_bucket[sid_j])
+    counts = np.bincount(np.asarray(cls)[np.asarray(over)], minlength=len(cfg.pair_buckets))
+    n_live = int(jnp.sum(state.alive))
+    # four steps per octave: a class's pairs cost V_b F_b each, more than a rare re-compile
+    return tuple(capacity_bucket(max(math.ceil(multiplier * int(c)), math.ceil(n_live / 16), 8), minimum=8, steps=4)
+                 for c in counts[:len(cfg.pair_buckets)])
 
 
 def resize_pairs(pstate: PairState, capacity: int, n_planes: int) -> PairState:

@@ -16,7 +16,11 @@ entries nor as partners.
 Two layouts (static option ``half``):
 
 * full list: each pair appears twice, in row ``i`` and in row ``j``;
-* half list: the pair ``(i, j)`` appears once, in row ``min(i, j)``.
+* half list: the pair ``(i, j)`` appears once, in the row of its *owner*
+  (:func:`owner_row`): ``min(i, j)`` when ``i + j`` is even, else ``max(i, j)``.  Always
+  the same row for the same pair, and each particle owns about half of its pairs whatever
+  its slot — with "row min(i, j)" the lowest slot of a fragment cluster (fragments take
+  consecutive slots) would hold all the cluster's pairs and set the width K for every row.
 
 Two construction methods (static option ``method``):
 
@@ -115,6 +119,7 @@ __all__ = [
     "pair_mask",
     "pair_indices",
     "compact_pairs",
+    "owner_row",
     "outside_grid",
     "describe_error",
     "NEIGHBOR_OVERFLOW",
@@ -395,6 +400,18 @@ def _segments(cfg: NeighborConfig, cell_i, start):
     return a, b
 
 
+def owner_row(i, j):
+    """Host (numpy): the row of a half list that holds the pair (i, j): min(i, j) if i + j
+    is even, else max(i, j)."""
+    i, j = np.asarray(i), np.asarray(j)
+    return np.where((i + j) % 2 == 0, np.minimum(i, j), np.maximum(i, j))
+
+
+def _owns(i, j):
+    """Row ``i`` holds the pair (i, j) in a half list (see :func:`owner_row`)."""
+    return (j > i) == ((i + j) % 2 == 0)
+
+
 def _build_cell(cfg: NeighborConfig, pos, rad, live, count_only=False):
     c = cfg.capacity
     k = cfg.max_neighbors
@@ -413,7 +430,7 @@ def _build_cell(cfg: NeighborConfig, pos, rad, live, count_only=False):
         q = packed[s]
         m = valid & live[i] & (j != i) & _pair_test(pos[i], q[:, :3], rad[i], q[:, 3], cfg.skin)
         if cfg.half:
-            m = m & (j > i)
+            m = m & _owns(i, j)
         seg_over = live[i] & jnp.any((b - a) > seg)
         return j, m, seg_over
 
@@ -439,7 +456,7 @@ def _build_dense(cfg: NeighborConfig, pos, rad, live, count_only=False):
     def row(i):
         m = live & live[i] & (js != i) & _pair_test(pos[i], pos, rad[i], rad, cfg.skin)
         if cfg.half:
-            m = m & (js > i)
+            m = m & _owns(i, js)
         return m
 
     def finish(m):
@@ -695,7 +712,7 @@ def allocate(
       capacity_multiplier: measured maxima (neighbours per row, particles per grid
         segment) are multiplied by this to leave room for rearrangement (> 0; values
         below 1 make the first list overflow, which is only useful for testing).
-      half: build the half list (pair in row ``min(i, j)`` only) instead of the full one.
+      half: build the half list (each pair once, in its :func:`owner_row`) instead of the full one.
       box_lower, box_upper: optional ``(3,)`` bounds of the domain; the grid covers this
         box (grown where alive particles already lie outside it).  Without them it covers
         the particles' bounding box plus half a cell.  Particles that later leave the grid

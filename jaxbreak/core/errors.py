@@ -35,6 +35,7 @@ class ErrorCode(enum.IntFlag):
     OUTSIDE_GRID = 512         # a particle outside the grid box (clamped; warning)
     CONTACT_OVERFLOW = 1024    # active-pair capacity exceeded (pairs whose bounding spheres overlap)
     WALL_LIST_OVERFLOW = 2048  # wall-list capacity exceeded (particle-plane entries within reach)
+    PAIR_BUCKET_OVERFLOW = 4096  # more active pairs of one shape-size class than its capacity
 
 
 _TEXT = {
@@ -50,6 +51,7 @@ _TEXT = {
     ErrorCode.OUTSIDE_GRID: "particle outside the grid box (clamped, warning only)",
     ErrorCode.CONTACT_OVERFLOW: "active-pair capacity exceeded (pairs whose bounding spheres overlap)",
     ErrorCode.WALL_LIST_OVERFLOW: "wall-list capacity exceeded (particle-plane entries within reach)",
+    ErrorCode.PAIR_BUCKET_OVERFLOW: "more active pairs of one shape-size class than its pair capacity",
 }
 
 #: Bits after which the run cannot continue (the runner raises).
@@ -61,7 +63,7 @@ NONFINITE = ErrorCode.NAN | ErrorCode.INVALID_INPUT
 LIST_OVERFLOW = (ErrorCode.NEIGHBOR_OVERFLOW | ErrorCode.CELL_OVERFLOW | ErrorCode.RADIUS_OVERFLOW
                  | ErrorCode.CONTACT_OVERFLOW | ErrorCode.WALL_LIST_OVERFLOW)
 #: Bits the runner can clear by growing a static capacity and re-running the chunk.
-RETRYABLE = LIST_OVERFLOW | ErrorCode.WALL_OVERFLOW | ErrorCode.SLOT_OVERFLOW
+RETRYABLE = LIST_OVERFLOW | ErrorCode.WALL_OVERFLOW | ErrorCode.SLOT_OVERFLOW | ErrorCode.PAIR_BUCKET_OVERFLOW
 #: Informational bits.
 WARNING = ErrorCode.OUTSIDE_GRID
 

@@ -11,10 +11,11 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from jaxbreak.core.compaction import pad_row
+from jaxbreak.core import quaternion as quat
+from jaxbreak.core.compaction import compact_mask, pad_row
 from jaxbreak.physics import narrowphase as nph
 
-__all__ = ["face_sat_contact", "pair_contacts"]
+__all__ = ["face_sat_contact", "pair_contacts", "bucketed_face_sat"]
 
 
 def face_sat_contact(fa, fb):
@@ -47,26 +48,82 @@ def face_sat_contact(fa, fb):
     return depth, n, 0.5 * (ca + cb)
 
 
-def pair_contacts(cfg, params, state, geo, i, j):
-    """(depth, normal, point) (E,), (E, 3), (E, 3) of E pairs: particle ``i`` (A) with ``j`` (B).
+def _fast_features(features, sid, rotation, position, n_vertices: int, n_faces: int):
+    """World-frame features of ``face_sat_contact`` for shapes ``sid`` (E,), cut to their
+    size class's first ``n_vertices`` / ``n_faces`` entries (the rest pads by repetition)."""
+    verts = features["vertices"][:, :n_vertices][sid]
+    normals = features["face_normals"][:, :n_faces][sid]
+    world_n = quat.matvec(rotation[:, None], normals)
+    return {"vertices": position[:, None, :] + quat.matvec(rotation[:, None], verts),
+            "face_normals": world_n,
+            "face_offsets": features["face_offsets"][:, :n_faces][sid] + quat.dot3(world_n, position[:, None, :]),
+            "vertex_mask": features["vertex_mask"][:, :n_vertices][sid]}
 
-    ``i``, ``j`` index the particle arrays padded with one dummy row (the sentinel C).
+
+def bucketed_face_sat(cfg, params, state, geo, i, j, evaluate):
+    """The fast polyhedron test of E pairs by size class (``cfg.pair_buckets``).
+
+    A pair belongs to the class of its larger shape and is evaluated with that class's
+    V_b vertices and F_b faces only, on a compacted list of ``cfg.pair_capacity[b]``
+    entries, so that fragment pairs do not pay for a parent's geometry.  Pairs not in
+    ``evaluate`` (E,) bool (dead, sentinel, spheres) get depth -1.
+
+    Returns ``depth`` (E,), ``normal`` (E, 3), ``point`` (E, 3) and ``overflow`` (bool:
+    a class had more pairs than its capacity; the caller sets ``PAIR_BUCKET_OVERFLOW``).
+    """
+    E = i.shape[0]
+    dtype = state.position.dtype
+    sid = pad_row(state.shape_id)
+    pos, rot = pad_row(state.position), pad_row(geo.rotation)
+    bucket = params.shapes.pair_bucket
+    cls = jnp.maximum(bucket[sid[i]], bucket[sid[j]])
+    depth = jnp.full((E,), -1, dtype)
+    normal = jnp.zeros((E, 3), dtype)
+    point = jnp.zeros((E, 3), dtype)
+    overflow = jnp.zeros((), bool)
+    feats = params.shapes.features
+    for b, ((nv, nf), capacity) in enumerate(zip(cfg.pair_buckets, cfg.pair_capacity)):
+        sel, count = compact_mask((evaluate & (cls == b))[:, None], capacity)     # indices into E
+        overflow = overflow | (count > capacity)
+        ii, jj = pad_row(i)[sel], pad_row(j)[sel]
+        side = lambda k: _fast_features(feats, sid[k], rot[k], pos[k], nv, nf)
+        d, n, p = jax.vmap(face_sat_contact)(side(ii), side(jj))
+        depth = depth.at[sel].set(d, mode="drop")
+        normal = normal.at[sel].set(n, mode="drop")
+        point = point.at[sel].set(p, mode="drop")
+    return depth, normal, point, overflow
+
+
+def pair_contacts(cfg, params, state, geo, i, j, valid=None):
+    """(depth, normal, point, overflow): (E,), (E, 3), (E, 3) of E pairs, particle ``i`` (A)
+    with ``j`` (B), and a bool scalar (a size class's pair capacity was exceeded: only with
+    ``cfg.bucketed_pairs``, see :func:`bucketed_face_sat`).
+
+    ``i``, ``j`` index the particle arrays padded with one dummy row (the sentinel C);
+    ``valid`` (E,) bool: the pairs that need a contact (others may get any depth <= 0).
     """
     take = lambda x, k: pad_row(x)[k]
+    no_overflow = jnp.zeros((), bool)
     xi, xj = take(state.position, i), take(state.position, j)
     ri, rj = take(geo.radius, i), take(geo.radius, j)
     if not cfg.has_polyhedra:
-        return jax.vmap(nph.sphere_sphere)(xi, ri, xj, rj)
+        return (*jax.vmap(nph.sphere_sphere)(xi, ri, xj, rj), no_overflow)
     si, sj = take(geo.is_sphere, i), take(geo.is_sphere, j)
-    feats = {k: v[state.shape_id] for k, v in params.shapes.features.items()}
-    world = jax.vmap(nph.transform_features)(feats, geo.rotation, state.position)
-    wi = {k: take(v, i) for k, v in world.items()}
-    wj = {k: take(v, j) for k, v in world.items()}
-    if cfg.exact_polyhedra:
-        poly = jax.vmap(lambda a, b: nph.polyhedron_polyhedron(a, b))
-    else:
-        poly = jax.vmap(face_sat_contact)
-    depth, normal, point = poly(wi, wj)
+    overflow = no_overflow
+    if cfg.bucketed_pairs:
+        evaluate = ~si & ~sj if valid is None else valid & ~si & ~sj
+        depth, normal, point, overflow = bucketed_face_sat(cfg, params, state, geo, i, j, evaluate)
+    if not cfg.bucketed_pairs or cfg.has_spheres:
+        feats = {k: v[state.shape_id] for k, v in params.shapes.features.items()}
+        world = jax.vmap(nph.transform_features)(feats, geo.rotation, state.position)
+        wi = {k: take(v, i) for k, v in world.items()}
+        wj = {k: take(v, j) for k, v in world.items()}
+    if not cfg.bucketed_pairs:
+        if cfg.exact_polyhedra:
+            poly = jax.vmap(lambda a, b: nph.polyhedron_polyhedron(a, b))
+        else:
+            poly = jax.vmap(face_sat_contact)
+        depth, normal, point = poly(wi, wj)
     if cfg.has_spheres:
         def sph_poly(c, r, f):
             return nph.sphere_polyhedron(c, r, f["vertices"], f["face_normals"], f["face_offsets"], f["triangles"])
@@ -81,4 +138,4 @@ def pair_contacts(cfg, params, state, geo, i, j):
         depth = pick(d_ss, d_sp, d_ps, depth)
         normal = pick(n_ss, n_sp, -n_ps, normal)
         point = pick(p_ss, p_sp, p_ps, point)
-    return depth, normal, point
+    return depth, normal, point, overflow

@@ -35,8 +35,11 @@ def pair_stage(cfg, params, state, geo, pairs: PairState, forces: Forces):
         slots, max_active = flat, jnp.maximum(max_active, count)
     alive = pad_row(state.alive)
     valid = (j < C) & alive[i] & alive[j]
-    depth, normal, point = pair_contacts(cfg, params, state, geo, i, j)
+    depth, normal, point, class_overflow = pair_contacts(cfg, params, state, geo, i, j, valid)
     depth = jnp.where(valid, depth, -1)
+    if cfg.bucketed_pairs:   # a size class's capacity exceeded: the runner grows it, re-runs
+        state = state.replace(errors=state.errors | jnp.where(
+            class_overflow, ErrorCode.PAIR_BUCKET_OVERFLOW, 0).astype(jnp.int32))
     take = lambda x, k: pad_row(x)[k]
     m_i, m_j = take(state.mass, i), take(state.mass, j)
     r_i, r_j = take(geo.radius, i), take(geo.radius, j)

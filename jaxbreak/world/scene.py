@@ -53,10 +53,18 @@ class StepConfig:
     #                                            a tuple: one capacity per vertex bucket)
     vertex_buckets: tuple | None = None  # padded vertex counts of the shape buckets the plane stage
     #                                      evaluates separately (None: one padded table)
+    pair_buckets: tuple | None = None    # (V_b, F_b) of the size classes of polyhedron pairs (fast
+    #                                      SAT; None: one padded evaluation)
+    pair_capacity: tuple | None = None   # active pairs evaluated per class (the runner sizes it)
 
     @property
     def n_walls(self) -> int:
         return self.n_planes + self.n_patches
+
+    @property
+    def bucketed_pairs(self) -> bool:
+        """Polyhedron pairs evaluated by size class (classes and their capacities set)."""
+        return self.pair_buckets is not None and self.pair_capacity is not None
 
 
 @jax.tree_util.register_dataclass
@@ -197,6 +205,7 @@ class Scene:
             breakage=self.breakage.config if (e.breakage and self.breakage is not None) else None,
             exact_polyhedra=self.exact_polyhedra,
             vertex_buckets=self._vertex_buckets(),
+            pair_buckets=self._pair_buckets()[0],
         )
 
     def _vertex_buckets(self):
@@ -210,13 +219,26 @@ class Scene:
         buckets = vertex_buckets(self.all_shapes)
         return buckets if len(buckets) > 1 else None
 
+    def _pair_buckets(self):
+        """Size classes of polyhedron pairs (fast SAT with particle contacts and shapes of
+        several sizes: parents and fragments), as :func:`jaxbreak.physics.features.pair_buckets`;
+        (None, None) when one padded evaluation is used."""
+        e = self.effects
+        if not e.particle_contact or self.exact_polyhedra or all(s.is_sphere for s in self.all_shapes):
+            return None, None
+        from jaxbreak.physics.features import pair_buckets
+
+        buckets, bucket_of = pair_buckets(self.all_shapes)
+        return (buckets, bucket_of) if len(buckets) > 1 else (None, None)
+
     def params(self) -> SceneParams:
         shapes = build_shape_table(self.all_shapes, dtype=self.dtype, class_names=self.class_names,
                                    buckets=self._vertex_buckets())
         has_mesh = self.effects.walls and any(w.kind == "mesh" for w in self.walls)
         if (self.effects.particle_contact or has_mesh) and any(not s.is_sphere for s in self.all_shapes):
             from jaxbreak.physics.features import attach_features
-            shapes = attach_features(shapes, self.all_shapes, dtype=self.dtype)
+            shapes = attach_features(shapes, self.all_shapes, dtype=self.dtype,
+                                     pair_classes=self._pair_buckets()[1])
         walls = build_wall_table(self.walls, dtype=self.dtype) if (self.effects.walls and self.walls) else None
         brk = self.breakage.tables(self.dtype) if (self.effects.breakage and self.breakage is not None) else None
         return SceneParams(shapes=shapes, pairs=self.pairs, walls=walls,

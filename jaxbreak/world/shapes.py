@@ -280,6 +280,8 @@ class ShapeTable:
         table per bucket (shape s is used only from its own bucket's table) — so that a
         12-vertex fragment is not evaluated at a 578-vertex parent's cost; None when the
         scene uses one padded table.
+      pair_bucket: (S,) int32 size class of each shape for polyhedron pairs
+        (``StepConfig.pair_buckets``; None: one padded evaluation).
     """
 
     is_sphere: jax.Array
@@ -293,6 +295,7 @@ class ShapeTable:
     n_vertices: jax.Array | None = None
     vertex_bucket: jax.Array | None = None
     bucket_vertices: tuple | None = None
+    pair_bucket: jax.Array | None = None
 
     @property
     def n_shapes(self) -> int:

@@ -228,11 +228,17 @@ SLOT_FIELDS = ("position", "velocity", "orientation", "angular_velocity", "mass"
 _DEAD = {"mass": 1.0, "inertia": 1.0, "orientation": (1.0, 0.0, 0.0, 0.0)}
 
 
-def capacity_bucket(n: int, *, minimum: int = 16) -> int:
+def capacity_bucket(n: int, *, minimum: int = 16, steps: int = 1) -> int:
     """The size bucket for ``n`` slots: the next power of two >= max(n, minimum), so that a
-    growing scene compiles its step for only a few capacities."""
+    growing scene compiles its step for only a few capacities; with ``steps`` > 1 (a power
+    of two), the next of ``steps`` equal steps per octave (4: ..., 1024, 1280, 1536, 1792,
+    2048, ...), for lists whose cost is worth more than a compile."""
     n = max(int(n), int(minimum), 1)
-    return 1 << (n - 1).bit_length()
+    top = 1 << (n - 1).bit_length()
+    if steps <= 1 or top < 2 * steps:
+        return top
+    grain = top // (2 * steps)
+    return -(-n // grain) * grain
 
 
 def live_extent(state: ParticleState) -> int:

@@ -67,6 +67,9 @@ def list_pairs(nbrs):
 
 def assert_matches(nbrs, pos, rad, alive, skin):
     got = list_pairs(nbrs)
+    if nbrs.half:   # each pair once, in its owner's row (both orders never)
+        assert all(nb.owner_row(i, j) == i for i, j in got), "a pair outside its owner's row"
+        got = {(min(i, j), max(i, j)) for i, j in got}
     sure, amb = brute_pairs(pos, rad, alive, skin, nbrs.half)
     assert len(amb) <= 2
     missing = sure - got

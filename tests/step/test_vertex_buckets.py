@@ -35,7 +35,8 @@ def test_bucketed_planes_equal_single_padded_table(dtype):
     radius = np.array([shapes[s].radius for s in sid])
     pos = np.column_stack([rng.uniform(-0.3, 0.3, (n, 2)), radius * rng.uniform(0.6, 1.1, n)])   # many touch
     state = scene.make_state(capacity=32, position=pos, shape_id=sid, orientation=random_np(rng, n),
-                             velocity=rng.normal(0, 0.3, (n, 3)), angular_velocity=rng.normal(0, 5, (n, 3)))
+                             velocity=rng.normal(0, 0.3, (n, 3)), angular_velocity=rng.normal(0, 5, (n, 3)),
+                             max_initial_overlap=None)   # deep plate overlaps on purpose; particles may overlap
     params = scene.params()
     touching = int(np.sum(plane_reach(params.walls, state.position, params.shapes.radius[state.shape_id],
                                       state.alive)))

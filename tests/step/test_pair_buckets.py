@@ -1,0 +1,120 @@
+"""Polyhedron pairs by size class: each pair is evaluated with its larger shape's class's
+vertices and faces only (``StepConfig.pair_buckets``).
+
+Reference: the same pairs through the single padded evaluation (every shape padded to the
+largest).  Padding repeats entry 0, so the classes' cut tables give the same separating
+axis, depth and support points: forces, torques, compressive forces and springs must
+agree to round-off, for spheres, small fragment-like polyhedra and a large parent in one
+cluster.  And the springs moved at a list rebuild equal a brute-force all-pairs match.
+"""
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from tolerances import tol
+
+from jaxbreak.broadphase.contact_lists import allocate_pairs, move_springs, pair_capacity_for
+from jaxbreak.core.errors import ErrorCode
+from jaxbreak.core.quaternion import random_np
+from jaxbreak.step.forces import Forces, particle_geometry
+from jaxbreak.step.pairs import pair_stage
+from jaxbreak.world import materials as mat
+from jaxbreak.world.scene import Effects, Scene
+from jaxbreak.world.shapes import random_convex, sphere, uv_sphere
+
+
+def _cluster(dtype, with_spheres):
+    shapes = [uv_sphere(0.04, 12), random_convex(8, 0.008, seed=1), random_convex(24, 0.012, seed=2),
+              random_convex(60, 0.02, seed=3)] + ([sphere(0.01)] if with_spheres else [])
+    p = mat.Material("p", 2000.0, 0.25, 1e7)
+    scene = Scene(shapes=shapes, materials=[p], interactions={("p", "p"): mat.Interaction(0.5, 0.3, stiffness=1e6)},
+                  effects=Effects(gravity=False, walls=False, particle_contact=True), stiffness=1e6, dt=1e-6,
+                  dtype=dtype, allow_large_dt=True, exact_polyhedra=False)
+    rng = np.random.default_rng(5)
+    n = 40
+    sid = rng.integers(0, len(shapes), n)
+    sid[:len(shapes)] = np.arange(len(shapes))
+    pos = rng.uniform(-0.045, 0.045, (n, 3))        # a dense cluster: many overlapping pairs
+    state = scene.make_state(capacity=48, position=pos, shape_id=sid, orientation=random_np(rng, n),
+                             velocity=rng.normal(0, 0.3, (n, 3)), angular_velocity=rng.normal(0, 5, (n, 3)),
+                             max_initial_overlap=None)
+    return scene, state
+
+
+@pytest.mark.parametrize("dtype,with_spheres", [("float32", True), ("float64", False)])
+def test_pair_classes_equal_single_padded_evaluation(dtype, with_spheres):
+    scene, state = _cluster(dtype, with_spheres)
+    params = scene.params()
+    cfg = scene.step_config()
+    assert cfg.pair_buckets is not None and len(cfg.pair_buckets) >= 3
+    pairs = allocate_pairs(scene, params, state)
+    bucketed = dataclasses.replace(cfg, pair_capacity=pair_capacity_for(cfg, params, state, pairs))
+    padded = dataclasses.replace(cfg, pair_buckets=None)
+    geo = particle_geometry(cfg, params, state)
+    (fb, sb, pb), (fp, sp, pp) = [pair_stage(c, params, state, geo, pairs, Forces.zeros(state))
+                                  for c in (bucketed, padded)]
+    assert int(sb.errors) == 0
+    n_touch = int(np.sum(np.asarray(fp.n_contacts))) // 2
+    assert n_touch > 30, n_touch
+    t = tol(dtype, "geometry")
+    scale = float(np.abs(np.asarray(fp.force)).max())
+    for a, b in ((fb.force, fp.force), (fb.torque, fp.torque), (fb.cf, fp.cf)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=t["rtol"], atol=t["rtol"] * scale)
+    np.testing.assert_array_equal(np.asarray(fb.n_contacts), np.asarray(fp.n_contacts))
+    np.testing.assert_allclose(np.asarray(pb.spring), np.asarray(pp.spring), rtol=t["rtol"], atol=1e-12)
+
+
+def test_pair_class_overflow_sets_its_bit():
+    scene, state = _cluster("float32", False)
+    params = scene.params()
+    cfg = scene.step_config()
+    pairs = allocate_pairs(scene, params, state)
+    tiny = dataclasses.replace(cfg, pair_capacity=(1,) * len(cfg.pair_buckets))
+    _, st, _ = pair_stage(tiny, params, state, particle_geometry(cfg, params, state), pairs, Forces.zeros(state))
+    assert int(st.errors) & ErrorCode.PAIR_BUCKET_OVERFLOW
+
+
+def _brute_force_move(spring, partner, new_idx):
+    C, K = partner.shape
+    out = np.zeros((C, new_idx.shape[1], 3), spring.dtype)
+    for i in range(C):
+        for k, j in enumerate(partner[i]):
+            if j < C:
+                hit = np.flatnonzero(new_idx[i] == j)
+                if len(hit):
+                    out[i, hit[0]] = spring[i, k]
+    return out
+
+
+@pytest.mark.parametrize("C,K,K_new", [(9, 1, 1), (40, 4, 4), (40, 4, 9)])
+def test_moved_springs_equal_brute_force_match(C, K, K_new):
+    rng = np.random.default_rng(C + K + K_new)
+
+    def half_list(width):
+        out = np.full((C, width), C)
+        for i in range(C - 1):
+            n = rng.integers(0, min(width, C - 1 - i) + 1)
+            out[i, :n] = rng.choice(np.arange(i + 1, C), size=n, replace=False)
+        return out
+
+    old, new = half_list(K), half_list(K_new)
+    keep = rng.random((C, min(K, K_new))) < 0.6          # many pairs stay, in other columns
+    new[:, :min(K, K_new)] = np.where(keep, old[:, ::-1][:, :min(K, K_new)], new[:, :min(K, K_new)])
+    for i in range(C):                                    # no duplicate partner within a row
+        row, seen = new[i], set()
+        for k, j in enumerate(row):
+            if j < C and j in seen:
+                row[k] = C
+            seen.add(j)
+    spring = rng.normal(size=(C, K, 3)).astype(np.float32)
+    spring[old >= C] = 0
+    expected = _brute_force_move(spring, old, new)
+    got = jax.jit(move_springs)(jnp.asarray(spring), jnp.asarray(old, jnp.int32), None, jnp.asarray(new, jnp.int32))
+    np.testing.assert_array_equal(np.asarray(got), expected)
+    # only the listed entries hold springs: the others are never read
+    flat = np.flatnonzero(old.reshape(-1) < C).astype(np.int32)
+    flat = np.concatenate([flat, np.full(5, C * K, np.int32)])
+    got = move_springs(jnp.asarray(spring), jnp.asarray(old, jnp.int32), jnp.asarray(flat), jnp.asarray(new, jnp.int32))
+    np.testing.assert_array_equal(np.asarray(got), expected)
