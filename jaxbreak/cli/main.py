@@ -77,6 +77,13 @@ def _add_drop(sub):
                    help="random orientations (one vmapped batch)")
     p.add_argument("--seed", type=int, default=_default(O, "seed"), help=_SEED_HELP)
     p.add_argument("--no-gravity", action="store_true", help="switch gravity off (-9.81 m/s^2 along z otherwise)")
+    p.add_argument("--angle", type=float, default=None, metavar="DEG",
+                   help="incidence angle from the plate normal [deg]: --velocity is split into v cos and "
+                        "v sin (along +x); switches rotation on")
+    p.add_argument("--tangential-velocity", type=float, default=None, metavar="V",
+                   help="tangential velocity along +x [m/s] (the normal one is --velocity); switches rotation on")
+    p.add_argument("--spin", type=float, default=None, metavar="W",
+                   help="initial angular velocity about +y [rad/s]; switches rotation on")
     p.add_argument("--json", action="store_true", help=_JSON_HELP)
     p.add_argument("--vtk", default=None, metavar="DIR", help=_VTK_HELP)
     p.set_defaults(func=_run_drop)
@@ -92,7 +99,8 @@ def _run_drop(args):
                        velocity=args.velocity, contact=args.contact, restitution=args.restitution,
                        stiffness=args.stiffness, friction=args.friction, rolling_friction=args.rolling_friction,
                        tension=not args.no_tension, dt=args.dt, dtype=args.dtype, orientations=args.orientations,
-                       seed=args.seed, gravity=not args.no_gravity)
+                       seed=args.seed, gravity=not args.no_gravity, angle=args.angle,
+                       tangential_velocity=args.tangential_velocity, spin=args.spin)
     return run_drop(opts, vtk=args.vtk)
 
 

@@ -3,6 +3,12 @@
 This is the paper's §3.2 impact simulation: run it for many random orientations (one vmapped
 batch) and take the median maximum compressive force to get the force-velocity correlation
 maxCF = a·v (Eq. 2).  The summary carries everything needed to check the result by hand.
+
+Oblique impacts: ``angle`` (incidence from the plate normal: the impact speed ``velocity``
+split into v_n = v cos θ and v_t = v sin θ along +x), or ``tangential_velocity`` (v_t along
++x, v_n = ``velocity``), and ``spin`` (ω about +y: a positive spin moves the contact point
+by −R ω along x, against a positive v_t).  Any of the three switches rotation on (a static
+flag of the step) and adds the tangential rebound to the summary.
 """
 from __future__ import annotations
 
@@ -46,8 +52,41 @@ class DropOptions:
     seed: int = 0
     gravity: bool = True
     steps_per_contact: int = 1000
+    angle: float | None = None                 # incidence from the normal [deg], [0, 90)
+    tangential_velocity: float | None = None   # v_t along +x [m/s] (v_n = velocity)
+    spin: float | None = None                  # ω about +y [rad/s]
+
+    @property
+    def oblique(self) -> bool:
+        """True when an incidence angle, tangential velocity or spin is given (rotation on)."""
+        return self.angle is not None or self.tangential_velocity is not None or self.spin is not None
+
+    @property
+    def impact_velocity(self) -> tuple:
+        """The particle's velocity at impact (v_t, 0, −v_n) [m/s]."""
+        if self.angle is not None:
+            a = math.radians(self.angle)
+            return (self.velocity * math.sin(a), 0.0, -self.velocity * math.cos(a))
+        return (self.tangential_velocity or 0.0, 0.0, -self.velocity)
+
+    @property
+    def normal_velocity(self) -> float:
+        """Normal approach speed v_n [m/s]."""
+        return -self.impact_velocity[2]
 
     def __post_init__(self):
+        from jaxbreak.core.validation import finite_number
+
+        if self.angle is not None:
+            a = finite_number(self.angle, "angle")
+            if not 0 <= a < 90:
+                raise ValueError(f"angle must be in [0, 90) degrees from the plate normal, got {self.angle!r}")
+            if self.tangential_velocity is not None:
+                raise ValueError("angle and tangential_velocity are two ways to give one velocity: give one of them")
+        if self.tangential_velocity is not None:
+            finite_number(self.tangential_velocity, "tangential_velocity")
+        if self.spin is not None:
+            finite_number(self.spin, "spin")
         for name in ("diameter", "density", "velocity", "stiffness"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -104,7 +143,7 @@ def drop_scene(opts: DropOptions, shape: ShapeTemplate | None = None) -> Scene:
         shapes=[shape], materials=[particle, mat.STEEL], interactions={("particle", "steel"): inter},
         walls=[plane([0, 0, 0], [0, 0, 1], material=1, name="plate")],
         effects=Effects(gravity=opts.gravity, walls=True, particle_contact=False, friction=opts.friction > 0,
-                        rolling_friction=opts.rolling_friction > 0, rotation=not shape.is_sphere, breakage=False),
+                        rolling_friction=opts.rolling_friction > 0, rotation=opts.oblique or not shape.is_sphere, breakage=False),
         law=opts.contact, tension=opts.tension, stiffness=opts.stiffness, dt=dt, dtype=opts.dtype)
 
 
@@ -113,7 +152,7 @@ def _contact_time_estimate(opts: DropOptions, shape: ShapeTemplate, mass: float)
         return math.pi * math.sqrt(mass / opts.stiffness)
     e_star = mat.effective_youngs_modulus(
         mat.Material("p", opts.density, mat.SINTER.poisson_ratio, mat.SINTER.shear_modulus), mat.STEEL)
-    return 2.87 * (mass**2 / (shape.radius * e_star**2 * opts.velocity)) ** 0.2
+    return 2.87 * (mass**2 / (shape.radius * e_star**2 * opts.normal_velocity)) ** 0.2
 
 
 def _auto_dt(opts, shape, mass):
@@ -124,6 +163,12 @@ def _auto_dt(opts, shape, mass):
 def drop_record(state, n_contacts, params=None):
     return {"cf": state.compressive_force[0], "vz": state.velocity[0, 2], "contacts": n_contacts[0],
             "z": state.position[0, 2]}
+
+
+def drop_oblique_record(state, n_contacts, params=None):
+    """:func:`drop_record` plus the tangential velocity v_x and the spin ω_y."""
+    return {**drop_record(state, n_contacts, params), "vx": state.velocity[0, 0],
+            "wy": state.angular_velocity[0, 1]}
 
 
 def drop_pose_record(state, n_contacts, params=None):
@@ -175,17 +220,20 @@ def run_drop(opts: DropOptions, *, shape: ShapeTemplate | None = None, return_re
     m = shape.mass(opts.density)
     gap = 1e-3 * opts.diameter
     t_c = _contact_time_estimate(opts, shape, m)
-    n_steps = int(math.ceil((gap / opts.velocity + 2.5 * t_c) / scene.dt)) + 10
+    v_in = opts.impact_velocity
+    n_steps = int(math.ceil((gap / opts.normal_velocity + 2.5 * t_c) / scene.dt)) + 10
     rng = np.random.default_rng(opts.seed)
     n = int(opts.orientations)
     qs = np.tile([1.0, 0, 0, 0], (n, 1)) if (shape.is_sphere or n == 1 and opts.seed < 0) else quat.random_np(rng, n)
     states = [scene.make_state(capacity=1, position=[[0.0, 0.0, _initial_height(shape, q, gap)]],
-                               velocity=[[0.0, 0.0, -opts.velocity]], orientation=q[None], seed=opts.seed)
+                               velocity=[v_in], angular_velocity=[[0.0, opts.spin or 0.0, 0.0]],
+                               orientation=q[None], seed=opts.seed)
               for q in qs]
     batch = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
     import time
 
-    fn = _batched_drop(scene.step_config(), n_steps, drop_record if vtk is None else drop_pose_record)
+    record = drop_pose_record if vtk is not None else drop_oblique_record if opts.oblique else drop_record
+    fn = _batched_drop(scene.step_config(), n_steps, record)
     params = scene.params()
     t0 = time.perf_counter()
     exe = fn.lower(params, batch).compile()      # compile apart from the run, to report both
@@ -193,8 +241,11 @@ def run_drop(opts: DropOptions, *, shape: ShapeTemplate | None = None, return_re
     rec = jax.tree_util.tree_map(np.asarray, exe(params, batch))
     t2 = time.perf_counter()
     compute_s = t2 - t0
-    per = [_summarise(rec["cf"][i], rec["vz"][i], rec["contacts"][i], scene.dt, opts.velocity) for i in range(n)]
+    per = [_summarise(rec["cf"][i], rec["vz"][i], rec["contacts"][i], scene.dt, opts.normal_velocity)
+           for i in range(n)]
     summary = _drop_summary(opts, scene, shape, m, per, n_steps)
+    if opts.oblique and vtk is None:
+        summary.update(_oblique_summary(opts, shape, rec, n))
     summary["compute_s"] = compute_s   # compile + run of the batch
     summary.update(patterns_s=0.0, compile_s=t1 - t0, run_s=t2 - t1)
     if vtk is not None:
@@ -212,6 +263,23 @@ def _batched_drop(cfg, n_steps, record=drop_record):
     """One compiled, vmapped drop run per (step config, length, record): reused across calls."""
     return jax.jit(jax.vmap(lambda params, state: run_steps(cfg, params, state, n_steps, record=record)[2],
                             in_axes=(None, 0)))
+
+
+def _oblique_summary(opts, shape, rec, n):
+    """Tangential rebound of an oblique or spinning drop (median over orientations), at the
+    end of the run; the contact-point slip is v_x − R ω_y (a sphere's R; for a polyhedron
+    its circumscribed radius, so only indicative)."""
+    vx_in, _, vz_in = opts.impact_velocity
+    w_in = opts.spin or 0.0
+    vx, wy, vz = (float(np.median(rec[k][:, -1])) for k in ("vx", "wy", "vz"))
+    r = shape.radius
+    slip_in, slip_out = vx_in - r * w_in, vx - r * wy
+    return {"incidence_angle_deg": math.degrees(math.atan2(abs(vx_in), -vz_in)),
+            "normal_velocity_in_m_s": -vz_in, "tangential_velocity_in_m_s": vx_in, "spin_in_rad_s": w_in,
+            "normal_velocity_out_m_s": vz, "tangential_velocity_out_m_s": vx, "spin_out_rad_s": wy,
+            "rebound_angle_deg": math.degrees(math.atan2(abs(vx), vz)) if vz > 0 else float("nan"),
+            "contact_slip_in_m_s": slip_in, "contact_slip_out_m_s": slip_out,
+            "tangential_restitution": slip_out / slip_in if slip_in != 0 else float("nan")}
 
 
 def _summarise(cf, vz, contacts, dt, v_in):
@@ -235,7 +303,7 @@ def _drop_summary(opts, scene, shape, m, per, n_steps):
     out = {
         "scene": "drop", "shape": shape.name, "n_vertices": int(len(shape.vertices)),
         "diameter_m": opts.diameter, "density_kg_m3": opts.density, "mass_kg": m, "volume_m3": shape.volume,
-        "velocity_m_s": opts.velocity, "specific_energy_J_per_kg": 0.5 * opts.velocity**2,
+        "velocity_m_s": opts.velocity, "specific_energy_J_per_kg": 0.5 * sum(v * v for v in opts.impact_velocity),
         "contact": opts.contact, "restitution_requested": opts.restitution, "dt_s": scene.dt, "steps": n_steps,
         "dtype": opts.dtype, "orientations": len(per), "complete": bool(all(p["complete"] for p in per)),
         "max_compressive_force_N": float(np.median(cf)), "restitution": float(np.nanmedian(e)),
@@ -248,7 +316,8 @@ def _drop_summary(opts, scene, shape, m, per, n_steps):
             "std": float(cf.std(ddof=1))}
         out["force_velocity_a"] = out["max_compressive_force_N"] / opts.velocity
     if opts.contact == "hooke":
-        ref = analytic_hooke(stiffness=opts.stiffness, mass=m, restitution=opts.restitution, velocity=opts.velocity)
+        ref = analytic_hooke(stiffness=opts.stiffness, mass=m, restitution=opts.restitution,
+                            velocity=opts.normal_velocity)
         out.update(normal_stiffness_N_per_m=opts.stiffness, tangential_stiffness_N_per_m=opts.stiffness * 2 / 7,
                    damping_ratio=ref["damping_ratio"] if opts.tension else
                    laws.hooke_no_tension_damping_ratio(opts.restitution),
@@ -260,5 +329,5 @@ def _drop_summary(opts, scene, shape, m, per, n_steps):
                    effective_shear_modulus_Pa=float(scene.pairs.shear_eff[0, 1]),
                    damping_coefficient_beta=laws.hertz_damping_coefficient(opts.restitution),
                    analytic={"elastic_max_compressive_force_N": analytic_hertz_peak(
-                       mass=m, velocity=opts.velocity, radius=shape.radius, youngs_eff=e_star)})
+                       mass=m, velocity=opts.normal_velocity, radius=shape.radius, youngs_eff=e_star)})
     return out
