@@ -31,7 +31,7 @@ _FACADE = {
     "Scene": "jaxbreak.world.scene", "Effects": "jaxbreak.world.scene", "StepConfig": "jaxbreak.world.scene",
     "SceneParams": "jaxbreak.world.scene",
     "simulate": "jaxbreak.runner", "run_steps": "jaxbreak.runner", "SimulationError": "jaxbreak.runner",
-    "SimulationResult": "jaxbreak.runner", "make_step": "jaxbreak.step",
+    "SimulationResult": "jaxbreak.runner", "make_step": "jaxbreak.step", "contact_record": "jaxbreak.step.contacts",
     "ErrorCode": "jaxbreak.core.errors", "describe_errors": "jaxbreak.core.errors",
     "ParticleState": "jaxbreak.world.state", "make_state": "jaxbreak.world.state",
     "sphere": "jaxbreak.world.shapes", "uv_sphere": "jaxbreak.world.shapes", "box": "jaxbreak.world.shapes",

@@ -66,12 +66,18 @@ class SimulationResult:
 
 @functools.lru_cache(maxsize=64)
 def _compiled_chunk(cfg: StepConfig, n: int, record: Callable, batched: bool = False):
-    step = make_step(cfg)
+    # a record that sees the contacts (observables.contact_record) switches the step's
+    # per-contact output on at trace time and gets it as a fourth argument
+    select = getattr(record, "contact_selection", None)
+    step = make_step(cfg, contacts=select)
 
     def body(carry, _):
         params, state, pairs = carry
-        state, pairs, n_contacts = step(params, state, pairs)
-        return (params, state, pairs), record(state, n_contacts, params)
+        if select is None:
+            state, pairs, n_contacts = step(params, state, pairs)
+            return (params, state, pairs), record(state, n_contacts, params)
+        state, pairs, n_contacts, contacts = step(params, state, pairs)
+        return (params, state, pairs), record(state, n_contacts, params, contacts)
 
     def chunk(params, state, pairs):
         (params, state, pairs), rec = jax.lax.scan(body, (params, state, pairs), None, length=n)

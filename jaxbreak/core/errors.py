@@ -35,6 +35,7 @@ class ErrorCode(enum.IntFlag):
     OUTSIDE_GRID = 512         # a particle outside the grid box (clamped; warning)
     CONTACT_OVERFLOW = 1024    # active-pair capacity exceeded (pairs whose bounding spheres overlap)
     WALL_LIST_OVERFLOW = 2048  # wall-list capacity exceeded (particle-plane entries within reach)
+    RECORD_OVERFLOW = 4096     # a recorded particle had more pair contacts than contact_record's max_pairs
 
 
 _TEXT = {
@@ -50,10 +51,13 @@ _TEXT = {
     ErrorCode.OUTSIDE_GRID: "particle outside the grid box (clamped, warning only)",
     ErrorCode.CONTACT_OVERFLOW: "active-pair capacity exceeded (pairs whose bounding spheres overlap)",
     ErrorCode.WALL_LIST_OVERFLOW: "wall-list capacity exceeded (particle-plane entries within reach)",
+    ErrorCode.RECORD_OVERFLOW: "a recorded particle had more pair contacts than contact_record's max_pairs "
+                               "(raise max_pairs)",
 }
 
 #: Bits after which the run cannot continue (the runner raises).
-FATAL = ErrorCode.NAN | ErrorCode.ESCAPED | ErrorCode.INVALID_INPUT | ErrorCode.MESH_OVERFLOW
+FATAL = (ErrorCode.NAN | ErrorCode.ESCAPED | ErrorCode.INVALID_INPUT | ErrorCode.MESH_OVERFLOW
+         | ErrorCode.RECORD_OVERFLOW)
 #: Fatal bits no capacity can cause: checked before any re-allocation (a list that missed a
 #: contact can let a particle escape, so ESCAPED is judged after the re-run instead).
 NONFINITE = ErrorCode.NAN | ErrorCode.INVALID_INPUT

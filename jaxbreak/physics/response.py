@@ -157,6 +157,10 @@ class Response:
     normal_force: jax.Array   # (...) F_n [N]
     touching: jax.Array       # (...) bool
     spring: jax.Array         # (..., 3) updated tangential spring [m]
+    depth: jax.Array          # (...) overlap [m] (<= 0: no contact)
+    normal: jax.Array         # (..., 3) unit normal A -> B
+    point: jax.Array          # (..., 3) contact point [m]
+    v_rel: jax.Array          # (..., 3) velocity of B's contact point minus A's [m/s]
 
 
 def respond(law: ContactLaw, pairs, mat_a, mat_b, depth, normal, point, a: Body, b: Body, m_eff, r_eff,
@@ -182,7 +186,8 @@ def respond(law: ContactLaw, pairs, mat_a, mat_b, depth, normal, point, a: Body,
     f, tau_roll, fn, spring = contact_forces(law, p, depth, normal, v_rel, w_rel, m_eff, r_eff, spring, dt)
     torque_a = None if a.position is None else -jnp.cross(arm_a, f) - tau_roll
     return Response(force=f, torque_b=jnp.cross(arm_b, f) + tau_roll, torque_a=torque_a, normal_force=fn,
-                    touching=depth > 0, spring=spring)
+                    touching=depth > 0, spring=spring, depth=depth, normal=jnp.broadcast_to(normal, f.shape),
+                    point=jnp.broadcast_to(point, f.shape), v_rel=v_rel)
 
 
 def accumulate(index, force, torque, normal_force, touching, n: int):

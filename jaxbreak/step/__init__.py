@@ -23,6 +23,7 @@ import jax.numpy as jnp
 from jaxbreak.breakage.stage import breakage_stage
 from jaxbreak.broadphase.contact_lists import broad_phase
 from jaxbreak.step.checks import check_stage
+from jaxbreak.step.contacts import ContactSelection
 from jaxbreak.step.forces import Forces, particle_geometry
 from jaxbreak.step.integrate import gravity_stage, integrate_stage
 from jaxbreak.step.pairs import pair_stage
@@ -31,11 +32,16 @@ from jaxbreak.step.walls import wall_stage
 __all__ = ["make_step"]
 
 
-def make_step(cfg) -> Callable:
+def make_step(cfg, contacts: ContactSelection | None = None) -> Callable:
     """``step(params, state, pairs) -> (state, pairs, n_contacts)`` containing only the
     stages of ``cfg.effects`` (``cfg`` a :class:`~jaxbreak.world.scene.StepConfig`;
     ``pairs`` the :class:`~jaxbreak.broadphase.contact_lists.PairState`, None without
-    particle contacts)."""
+    particle contacts).
+
+    ``contacts`` (static :class:`~jaxbreak.step.contacts.ContactSelection`): the step
+    returns a fourth value, the selected particles' contacts of this step
+    ``{"wall": {...}, "pair": {...}}`` (the kinds the scene has; fields in
+    :mod:`jaxbreak.step.contacts`), evaluated at the step's start (x_n, v_{n-1/2})."""
     e = cfg.effects
 
     def step(params, state, pairs=None):
@@ -44,9 +50,9 @@ def make_step(cfg) -> Callable:
         if e.particle_contact:
             pairs = broad_phase(cfg, params, state, geo, pairs)
         if e.walls and cfg.n_walls:
-            forces, state, pairs = wall_stage(cfg, params, state, geo, pairs, forces)
+            forces, state, pairs = wall_stage(cfg, params, state, geo, pairs, forces, contacts)
         if e.particle_contact:
-            forces, state, pairs = pair_stage(cfg, params, state, geo, pairs, forces)
+            forces, state, pairs = pair_stage(cfg, params, state, geo, pairs, forces, contacts)
         if e.gravity:
             forces = gravity_stage(cfg, params, state, forces)
         state = integrate_stage(cfg, state, forces)
@@ -54,6 +60,8 @@ def make_step(cfg) -> Callable:
             state = breakage_stage(cfg, params, state)
         state = check_stage(cfg, state)
         state = state.replace(step=state.step + 1, time=state.time + jnp.asarray(cfg.dt, state.dtype))
+        if contacts is not None:
+            return state, pairs, forces.n_contacts, forces.contacts or {}
         return state, pairs, forces.n_contacts
 
     return step

@@ -20,6 +20,7 @@ class Forces:
     torque: jax.Array       # (C, 3) [N m], world frame
     cf: jax.Array           # (C,) compressive force CF = sum of normal-force magnitudes [N]
     n_contacts: jax.Array   # (C,) int32 touching contacts
+    contacts: dict | None = None   # per-contact output of selected particles (jaxbreak.step.contacts), by kind
 
     @classmethod
     def zeros(cls, state) -> "Forces":
@@ -27,7 +28,12 @@ class Forces:
         return cls(z, z, jnp.zeros_like(state.mass), jnp.zeros(state.capacity, jnp.int32))
 
     def add(self, force, torque, cf, n_contacts) -> "Forces":
-        return Forces(self.force + force, self.torque + torque, self.cf + cf, self.n_contacts + n_contacts)
+        return Forces(self.force + force, self.torque + torque, self.cf + cf, self.n_contacts + n_contacts,
+                      self.contacts)
+
+    def with_contacts(self, kind: str, value) -> "Forces":
+        """These sums with the per-contact output ``value`` of contact kind ``kind`` added."""
+        return dataclasses.replace(self, contacts={**(self.contacts or {}), kind: value})
 
 
 @dataclasses.dataclass(frozen=True)

@@ -3,6 +3,8 @@ rotation by a symmetric splitting into exact rotations about the principal axes,
 conserves |L| exactly and the energy to O(Δt²))."""
 from __future__ import annotations
 
+import dataclasses
+
 import jax.numpy as jnp
 
 from jaxbreak.core import quaternion as quat
@@ -12,8 +14,7 @@ __all__ = ["gravity_stage", "integrate_stage"]
 
 
 def gravity_stage(cfg, params, state, forces: Forces) -> Forces:
-    return Forces(forces.force + state.mass[:, None] * params.gravity[None, :], forces.torque, forces.cf,
-                  forces.n_contacts)
+    return dataclasses.replace(forces, force=forces.force + state.mass[:, None] * params.gravity[None, :])
 
 
 def _free_rotation(q, omega, inertia, dt):

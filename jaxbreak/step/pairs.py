@@ -14,14 +14,17 @@ from jaxbreak.core.compaction import pad_row
 from jaxbreak.core.errors import ErrorCode
 from jaxbreak.physics.pair_geometry import pair_contacts
 from jaxbreak.physics.response import Body, accumulate, respond
+from jaxbreak.step.contacts import pair_contacts_of
 from jaxbreak.step.forces import Forces
 
 __all__ = ["pair_stage"]
 
 
-def pair_stage(cfg, params, state, geo, pairs: PairState, forces: Forces):
+def pair_stage(cfg, params, state, geo, pairs: PairState, forces: Forces, select=None):
     """Forces from particle pairs (after the broad phase): returns ``(forces, state, pairs)``
-    with the pair springs, the active-pair list and its overflow bit updated in ``pairs``."""
+    with the pair springs, the active-pair list and its overflow bit updated in ``pairs``;
+    with ``select`` (:class:`~jaxbreak.step.contacts.ContactSelection`) the selected
+    particles' pair contacts in ``forces.contacts["pair"]`` (overflow: a bit in ``state``)."""
     C = state.capacity
     nbrs, spring = pairs.nbrs, pairs.spring
     idx = nbrs.idx
@@ -51,4 +54,8 @@ def pair_stage(cfg, params, state, geo, pairs: PairState, forces: Forces):
     # candidates not evaluated cannot touch: their springs are dropped (zero)
     spring = jnp.zeros((C * K, 3), r.spring.dtype).at[flat].set(r.spring, mode="drop").reshape(C, K, 3)
     pairs = dataclasses.replace(pairs, nbrs=nbrs, spring=spring, active_slots=slots, max_active=max_active)
-    return forces.add(*out), state, pairs
+    forces = forces.add(*out)
+    if select is not None:
+        seen, bits = pair_contacts_of(select, i, j, r, C)
+        forces, state = forces.with_contacts("pair", seen), state.replace(errors=state.errors | bits)
+    return forces, state, pairs

@@ -10,6 +10,7 @@ from jaxbreak.core.errors import ErrorCode
 from jaxbreak.physics.meshes import mesh_contacts
 from jaxbreak.physics.planes import plane_contacts, plane_entries, plane_reach
 from jaxbreak.physics.response import Body, accumulate, respond
+from jaxbreak.step import contacts as rec
 from jaxbreak.step.forces import Forces
 
 __all__ = ["wall_stage", "plane_stage", "mesh_stage"]
@@ -31,7 +32,7 @@ def _plane_entries_response(cfg, params, state, geo, part, plane, flat, vertices
                    take(state.mass), radius, spring, cfg.dt)
 
 
-def bucketed_plane_stage(cfg, params, state, geo):
+def bucketed_plane_stage(cfg, params, state, geo, select=None):
     """Planes, one list per vertex bucket (``cfg.vertex_buckets``): the entries of shapes of
     bucket b are evaluated with that bucket's V_b vertices only, so a fragment never pays
     for a parent's geometry.  Each bucket's list holds ``cfg.wall_capacity[b]`` entries
@@ -42,7 +43,7 @@ def bucketed_plane_stage(cfg, params, state, geo):
     errors = state.errors
     reach = plane_reach(walls, state.position, geo.radius, state.alive)          # (C, P)
     bucket = shapes.vertex_bucket[state.shape_id]
-    totals = None
+    totals = seen = None
     springs = jnp.zeros((C * P, 3), state.dtype)
     for b, capacity in enumerate(cfg.wall_capacity):
         flat, count = compact_mask(reach & (bucket == b)[:, None], capacity)
@@ -55,18 +56,22 @@ def bucketed_plane_stage(cfg, params, state, geo):
         out = accumulate(part, r.force, r.torque_b, r.normal_force, r.touching, C)
         totals = out if totals is None else tuple(a + x for a, x in zip(totals, out))
         springs = springs.at[flat].set(r.spring, mode="drop")      # buckets are disjoint
-    return totals, springs.reshape(C, P, 3), errors
+        if select is not None:
+            seen = rec.wall_contacts(select, part, plane, r, C, cfg.n_walls, seen)
+    return totals, springs.reshape(C, P, 3), errors, seen
 
 
-def plane_stage(cfg, params, state, geo, wall_list=None):
+def plane_stage(cfg, params, state, geo, wall_list=None, select=None):
     """Planes on ``wall_list`` (flat entries selected at the last neighbour-list build, see
     :func:`jaxbreak.broadphase.contact_lists.broad_phase`), else on the entries whose
     bounding sphere reaches a plane now (``cfg.wall_capacity``), else on all C x P.
 
-    Returns ``((force, torque, cf, n_contacts), springs (C, P, 3), errors)``.
+    Returns ``((force, torque, cf, n_contacts), springs (C, P, 3), errors, contacts)``:
+    ``contacts`` the (S, W, ...) wall contacts of the particles of ``select``
+    (:class:`~jaxbreak.step.contacts.ContactSelection`), None without it.
     """
     if cfg.vertex_buckets is not None and wall_list is None:
-        return bucketed_plane_stage(cfg, params, state, geo)
+        return bucketed_plane_stage(cfg, params, state, geo, select)
     walls = params.walls
     C, P = state.capacity, cfg.n_planes
     errors = state.errors
@@ -85,13 +90,15 @@ def plane_stage(cfg, params, state, geo, wall_list=None):
     out = accumulate(part, r.force, r.torque_b, r.normal_force, r.touching, C)
     # entries not evaluated cannot touch: their springs are dropped (zero)
     springs = jnp.zeros((C * P, 3), r.spring.dtype).at[flat].set(r.spring, mode="drop").reshape(C, P, 3)
-    return out, springs, errors
+    seen = None if select is None else rec.wall_contacts(select, part, plane, r, C, cfg.n_walls)
+    return out, springs, errors, seen
 
 
-def mesh_stage(cfg, params, state, geo):
+def mesh_stage(cfg, params, state, geo, select=None, seen=None):
     """Triangle-mesh patches (dense over C x Q; at most a few candidate triangles each).
 
-    Returns ``((force, torque, cf, n_contacts), springs (C, Q, 3), errors)``.
+    Returns ``((force, torque, cf, n_contacts), springs (C, Q, 3), errors, contacts)``
+    (``contacts``: ``seen`` with the patches' columns P.. filled, see :func:`plane_stage`).
     """
     walls, P = params.walls, cfg.n_planes
     depth, normal, point, mesh_overflow = mesh_contacts(
@@ -107,20 +114,30 @@ def mesh_stage(cfg, params, state, geo):
                 m_eff, r_eff, state.wall_spring[:, P:], cfg.dt)
     out = (jnp.sum(r.force, axis=1), jnp.sum(r.torque_b, axis=1), jnp.sum(jnp.maximum(r.normal_force, 0), axis=1),
            jnp.sum(r.touching, axis=1, dtype=jnp.int32))
-    return out, r.spring, errors
+    if select is not None:
+        C, Q = depth.shape
+        part = jnp.repeat(jnp.arange(C, dtype=jnp.int32), Q)
+        wall = jnp.tile(P + jnp.arange(Q, dtype=jnp.int32), C)
+        seen = rec.wall_contacts(select, part, wall, rec.flat_response(r), C, cfg.n_walls, seen)
+    return out, r.spring, errors, seen
 
 
-def wall_stage(cfg, params, state, geo, pairs, forces: Forces):
+def wall_stage(cfg, params, state, geo, pairs, forces: Forces, select=None):
     """Forces from every wall kind the scene has: returns ``(forces, state, pairs)`` with
-    the wall springs and error bits updated in ``state``."""
+    the wall springs and error bits updated in ``state``; with ``select`` (a static
+    :class:`~jaxbreak.step.contacts.ContactSelection`) ``forces.contacts["wall"]`` holds
+    the selected particles' wall contacts (S, W, ...)."""
     springs = []
+    seen = None
     if cfg.n_planes:
         wall_list = pairs.wall_slots if pairs is not None else None
-        out, s, errors = plane_stage(cfg, params, state, geo, wall_list)
+        out, s, errors, seen = plane_stage(cfg, params, state, geo, wall_list, select)
         forces, state = forces.add(*out), state.replace(errors=errors)
         springs.append(s)
     if cfg.n_patches:
-        out, s, errors = mesh_stage(cfg, params, state, geo)
+        out, s, errors, seen = mesh_stage(cfg, params, state, geo, select, seen)
         forces, state = forces.add(*out), state.replace(errors=errors)
         springs.append(s)
+    if select is not None:
+        forces = forces.with_contacts("wall", seen)
     return forces, state.replace(wall_spring=jnp.concatenate(springs, 1)), pairs
