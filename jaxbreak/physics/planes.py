@@ -7,6 +7,13 @@ exact; a polyhedron's contact with a plane has depth = the deepest vertex penetr
 a point that is the penetration-weighted mean of the penetrating vertices projected on
 the plane, which moves continuously as vertices enter and leave (vertex, edge and face
 contacts alike) and keeps the stiffness independent of how many vertices touch.
+
+Bounded rectangles have edges: a sphere past a free rim touches the closest point of the
+face (edge and corner contacts, normal through that point); a polyhedron is held by its
+vertices over the face (those hanging past a free rim do not count).  Edges shared with a
+coplanar rectangle (seams of a tiled floor, ``WallTable.plane_open``) give no edge contact:
+the neighbour has the face contact.  Not modelled: a rim edge cutting into a polyhedron's
+face with no vertex over the plate (the mesh stage's SAT fallback covers that for patches).
 """
 from __future__ import annotations
 
@@ -73,39 +80,75 @@ def plane_contacts(walls, plane, position, radius, is_sphere, vertices=None, n_v
         has no polyhedra;  n_vertices: (E,) how many of them are real (the rest is padding,
         ignored), or None: all.
     Returns:
-      depth (E,) [m] (<= 0: no contact), normal (E, 3), point (E, 3) [m].
+      depth (E,) [m] (<= 0: no contact), normal (E, 3) (the plane's; for a sphere past a
+      free rim, from the closest rim point to its centre), point (E, 3) [m] (on the face).
     """
     n = walls.plane_normal[plane]                                   # (E, 3)
     c = walls.plane_point[plane]
+    u, v = walls.plane_u[plane], walls.plane_v[plane]
+    half = walls.plane_half[plane]
+    is_open = walls.plane_open[plane]                               # (E, 4) +u, -u, +v, -v rims
     height = _dot3(position - c, n)                                 # centroid above plane
-    sphere_depth = radius - height
-    sphere_point = position - height[:, None] * n                   # centroid projected on the plane
+    rel_c = position - c
+    a_c, b_c = _dot3(rel_c, u), _dot3(rel_c, v)
+
+    def beyond(a, b):
+        """(past any edge, past an open rim, past a seam) of in-plane coordinates (E,) or (E, V)."""
+        shape = (half.shape[0],) + (1,) * (a.ndim - 1)
+        hu, hv = half[:, 0].reshape(shape), half[:, 1].reshape(shape)
+        past = (a > hu, a < -hu, b > hv, b < -hv)
+        op = [is_open[:, k].reshape(shape) for k in range(4)]
+        rim = (past[0] & op[0]) | (past[1] & op[1]) | (past[2] & op[2]) | (past[3] & op[3])
+        # a point exactly on a seam belongs to one tile only: the + sides are half-open
+        seam = ((a >= hu) & ~op[0]) | (past[1] & ~op[1]) | ((b >= hv) & ~op[2]) | (past[3] & ~op[3])
+        return past[0] | past[1] | past[2] | past[3], rim, seam
+
+    # Spheres: the closest point of the bounded face (face, edge or corner contact).  Past a
+    # free rim the contact is with the rim itself: depth R - |x - q|, normal (x - q)/|x - q|,
+    # q the centre clamped to the rectangle, so a sphere whose centre is past the edge but
+    # still overlapping is pushed off the rim (a floor with a hole is not one diameter wider).
+    # Past a seam (a coplanar rectangle continues the face) the neighbour has the contact.
+    past_c, _, seam_c = beyond(a_c, b_c)
+    q = c + jnp.clip(a_c, -half[:, 0], half[:, 0])[:, None] * u + jnp.clip(b_c, -half[:, 1], half[:, 1])[:, None] * v
+    d = position - q
+    dist = jnp.sqrt(jnp.maximum(_dot3(d, d), 1e-300))
+    sphere_depth = jnp.where(past_c, radius - dist, radius - height)
+    sphere_normal = jnp.where(past_c[:, None], d / dist[:, None], n)
+    sphere_point = jnp.where(past_c[:, None], q, position - height[:, None] * n)    # on the face
+    sphere_ok = ~seam_c
     if vertices is None:
-        depth, point = sphere_depth, sphere_point
+        depth, point, normal, ok = sphere_depth, sphere_point, sphere_normal, sphere_ok
     else:
         pen = -(_dot3(vertices, n[:, None, :]) - _dot3(c, n)[:, None])   # (E, V) penetration per vertex
+        use = jnp.ones(pen.shape, bool)
         if n_vertices is not None:   # padding repeats vertex 0: it must not weigh more
-            real = jnp.arange(pen.shape[1], dtype=jnp.int32)[None, :] < n_vertices[:, None]
-            pen = jnp.where(real, pen, -jnp.inf)
+            use = jnp.arange(pen.shape[1], dtype=jnp.int32)[None, :] < n_vertices[:, None]
+        finite_pen = jnp.where(use, pen, 0)
+        proj = vertices + finite_pen[..., None] * n[:, None, :]          # on the plane
+        # Polyhedra: only the vertices over the face or past a seam count (a vertex hanging
+        # past a free rim is not held by the plate): depth = the deepest, point = their
+        # penetration-weighted mean projected on the plane; a point past a seam belongs to
+        # the neighbour.  Infinite planes: every vertex.
+        rel_v = proj - c[:, None, :]
+        _, rim_v, _ = beyond(_dot3(rel_v, u[:, None, :]), _dot3(rel_v, v[:, None, :]))
+        pen = jnp.where(use & ~rim_v, pen, -jnp.inf)
         poly_depth = jnp.max(pen, axis=-1)
-        finite_pen = jnp.where(jnp.isfinite(pen), pen, 0)
         w = jnp.maximum(pen, 0)
         has = jnp.sum(w, axis=-1) > 0
         # deepest vertex when nothing penetrates (only used for masking anyway)
         w = jnp.where(has[:, None], w, jnp.where(pen == poly_depth[:, None], 1.0, 0.0).astype(w.dtype))
         wsum = jnp.sum(w, axis=-1)
-        proj = vertices + finite_pen[..., None] * n[:, None, :]          # on the plane
-        poly_point = jnp.sum(w[..., None] * proj, axis=1) / wsum[:, None]
+        poly_point = jnp.sum(w[..., None] * proj, axis=1) / jnp.where(wsum > 0, wsum, 1)[:, None]
+        poly_depth = jnp.where(jnp.isfinite(poly_depth), poly_depth, -1)
+        rel_p = poly_point - c
+        _, _, seam_p = beyond(_dot3(rel_p, u), _dot3(rel_p, v))
         depth = jnp.where(is_sphere, sphere_depth, poly_depth)
         point = jnp.where(is_sphere[:, None], sphere_point, poly_point)
-    # Bounded rectangles: ignore contacts whose point falls outside.
-    rel = point - c
-    half = walls.plane_half[plane]
-    inside = (jnp.abs(_dot3(rel, walls.plane_u[plane])) <= half[:, 0]) & \
-             (jnp.abs(_dot3(rel, walls.plane_v[plane])) <= half[:, 1])
+        normal = jnp.where(is_sphere[:, None], sphere_normal, n)
+        ok = jnp.where(is_sphere, sphere_ok, ~seam_p)
     # A bounded rectangle is a one-sided plate: a particle whose centroid is behind it (below
     # a belt, say) does not touch it (an infinite plane stays a half-space: nothing may pass).
     bounded = jnp.isfinite(half[:, 0]) | jnp.isfinite(half[:, 1])
-    inside = inside & ~(bounded & (height < 0))
-    depth = jnp.where(inside, depth, -jnp.ones_like(depth))
-    return depth, n, point
+    ok = ok & ~(bounded & (height < 0))
+    depth = jnp.where(ok, depth, -jnp.ones_like(depth))
+    return depth, normal, point

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["Wall", "plane", "rectangle", "mesh_walls", "box_walls", "WallTable", "build_wall_table"]
+__all__ = ["Wall", "plane", "rectangle", "mesh_walls", "box_walls", "WallTable", "build_wall_table", "open_edges"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -154,7 +154,9 @@ class WallTable:
     """Device arrays of the scene's walls (W walls; planes first, then mesh patches).
 
     planes: point (P, 3), normal (P, 3), u (P, 3), v (P, 3), half (P, 2), velocity (P, 3),
-    material (P,).  mesh: triangles (T, 3, 3), owner (T,) patch index in [0, Q), normal (Q, 3),
+    material (P,), open (P, 4) bool: whether the +u, −u, +v, −v edge of a bounded rectangle
+    is a free rim that gives edge and corner contacts (False where coplanar rectangles
+    continue the face past it: a seam of a tiled floor, handled by the neighbour).  mesh: triangles (T, 3, 3), owner (T,) patch index in [0, Q), normal (Q, 3),
     velocity (Q, 3), material (Q,).  Wall index w < P is a plane, else patch w - P.
     """
 
@@ -165,6 +167,7 @@ class WallTable:
     plane_half: jax.Array
     plane_velocity: jax.Array
     plane_material: jax.Array
+    plane_open: jax.Array
     tri: jax.Array
     tri_owner: jax.Array
     patch_normal: jax.Array
@@ -178,6 +181,40 @@ class WallTable:
     @property
     def n_patches(self) -> int:
         return self.patch_normal.shape[0]
+
+
+def open_edges(planes: Sequence[Wall], samples: int = 9) -> np.ndarray:
+    """(P, 4) bool: which edges (+u, −u, +v, −v) of each bounded rectangle are free rims.
+
+    An edge is a seam (not open) when coplanar rectangles with the same normal cover the
+    strip just past it along its whole length (``samples`` points, ends included, a
+    relative 1e-6 of the extent outside the edge): there the neighbour gives the contact,
+    so a sphere over a seam of a tiled floor is not pushed twice.  An edge only partly
+    covered counts as open."""
+    out = np.ones((len(planes), 4), bool)
+    half = [np.asarray(w.half_extents, np.float64) for w in planes]
+    for k, w in enumerate(planes):
+        if not np.all(np.isfinite(half[k])):
+            continue
+        scale = float(np.max(half[k]))
+        eps = 1e-6 * scale
+        others = [m for m, o in enumerate(planes) if m != k and np.dot(o.normal, w.normal) > 1 - 1e-9
+                  and abs(np.dot(o.point - w.point, w.normal)) <= 1e-9 * max(scale, 1e-300)]
+        if not others:
+            continue
+        t = np.linspace(-1.0, 1.0, samples)
+        hu, hv = half[k]
+        for e, (a, b) in enumerate([(hu + eps + 0 * t, hv * t), (-hu - eps + 0 * t, hv * t),
+                                    (hu * t, hv + eps + 0 * t), (hu * t, -hv - eps + 0 * t)]):
+            pts = w.point + a[:, None] * w.u_axis + b[:, None] * w.v_axis
+            covered = np.zeros(samples, bool)
+            for m in others:
+                o, ho = planes[m], half[m]
+                rel = pts - o.point
+                tol = 2 * eps
+                covered |= (np.abs(rel @ o.u_axis) <= ho[0] + tol) & (np.abs(rel @ o.v_axis) <= ho[1] + tol)
+            out[k, e] = not covered.all()
+    return out
 
 
 def build_wall_table(walls: Sequence[Wall], *, dtype="float32") -> WallTable:
@@ -198,6 +235,7 @@ def build_wall_table(walls: Sequence[Wall], *, dtype="float32") -> WallTable:
         plane_half=jnp.asarray(np.array([w.half_extents for w in planes], np.float64).reshape(-1, 2), f),
         plane_velocity=arr([w.velocity for w in planes], (-1, 3)),
         plane_material=jnp.asarray(np.array([w.material for w in planes], np.int32).reshape(-1), jnp.int32),
+        plane_open=jnp.asarray(open_edges(planes).reshape(-1, 4)),
         tri=jnp.asarray(np.concatenate(tris, 0) if tris else np.zeros((0, 3, 3)), f),
         tri_owner=jnp.asarray(np.concatenate(owner) if owner else np.zeros(0), jnp.int32),
         patch_normal=arr([w.normal for w in patches], (-1, 3)),
