@@ -337,8 +337,9 @@ def mindlin_reference(case: Impact, *, steps: int = 40000):
     about y, tangential motion along x): Hertz normal force with Tsuji damping, the
     incremental tangential spring k_t = 8 G* √(R* δ) with the Coulomb cap μ max(F_n, 0)
     (the elastic part decides stick or slip, the dashpot acts in stick), the lever arms of
-    the stages (R₁ − δ on a wall, whose contact plane is the wall's surface; R − δ/2 on each
-    sphere of a pair), integrated by the explicit midpoint rule with ``steps`` steps per
+    the stages (R − s δ on each sphere, s its share of the overlap,
+    :func:`~jaxbreak.world.materials.overlap_share`: 1 against a rigid wall, 1/2 between
+    equal materials), integrated by the explicit midpoint rule with ``steps`` steps per
     elastic contact time: an independent, much finer integration of the model's equations,
     to which the DEM step must converge.
 
@@ -352,6 +353,7 @@ def mindlin_reference(case: Impact, *, steps: int = 40000):
     gamma = 2 * math.sqrt(5.0 / 6.0) * laws.hertz_damping_coefficient(inter.restitution)
     mu, td = inter.friction, inter.tangential_damping
     wall = case.target == "wall"
+    s1 = mat.overlap_share(case.target_material, case.material)     # sphere 1's share of δ
     r1, m1 = case.radius, case.mass
     i1 = 0.4 * m1 * r1 * r1
     if wall:
@@ -363,7 +365,8 @@ def mindlin_reference(case: Impact, *, steps: int = 40000):
 
     def slip(y):
         d, _, a1, w1, a2, w2, _ = y
-        l1, l2 = (r1 - max(d, 0.0), 0.0) if wall else (r1 - 0.5 * max(d, 0.0), r2 - 0.5 * max(d, 0.0))
+        dd = max(d, 0.0)
+        l1, l2 = (r1 - s1 * dd, 0.0) if wall else (r1 - s1 * dd, r2 - (1 - s1) * dd)
         return (a1 - w1 * l1) - (a2 + w2 * l2), l1, l2
 
     def rates(y, xi):

@@ -16,6 +16,7 @@ from jaxbreak.physics.pair_geometry import pair_contacts
 from jaxbreak.physics.response import Body, accumulate, respond
 from jaxbreak.step.contacts import pair_contacts_of
 from jaxbreak.step.forces import Forces
+from jaxbreak.step.walls import sphere_contact_point
 
 __all__ = ["pair_stage"]
 
@@ -39,6 +40,12 @@ def pair_stage(cfg, params, state, geo, pairs: PairState, forces: Forces, select
     alive = pad_row(state.alive)
     valid = (j < C) & alive[i] & alive[j]
     depth, normal, point = pair_contacts(cfg, params, state, geo, i, j)
+    # a sphere B's contact point at R_B - share·δ (materials.overlap_share: mid-overlap for
+    # equal materials), as against a wall: the same lever arm on a huge sphere as on a plane
+    mat_i, mat_j = pad_row(state.material_id)[i], pad_row(state.material_id)[j]
+    point = sphere_contact_point(point, pad_row(state.position)[j], pad_row(geo.radius)[j],
+                                 pad_row(geo.is_sphere)[j] & pad_row(geo.is_sphere)[i], depth, normal,
+                                 params.pairs.overlap_share[mat_i, mat_j])
     depth = jnp.where(valid, depth, -1)
     take = lambda x, k: pad_row(x)[k]
     m_i, m_j = take(state.mass, i), take(state.mass, j)

@@ -13,7 +13,7 @@ from jaxbreak.physics.response import Body, accumulate, respond
 from jaxbreak.step import contacts as rec
 from jaxbreak.step.forces import Forces
 
-__all__ = ["wall_stage", "plane_stage", "mesh_stage"]
+__all__ = ["wall_stage", "plane_stage", "mesh_stage", "sphere_contact_point"]
 
 
 def _plane_entries_response(cfg, params, state, geo, part, plane, flat, vertices, n_vertices):
@@ -23,13 +23,25 @@ def _plane_entries_response(cfg, params, state, geo, part, plane, flat, vertices
     take = lambda x: pad_row(x)[part]
     pos = take(state.position)
     radius = take(geo.radius)
-    depth, normal, point = plane_contacts(walls, plane, pos, radius, take(geo.is_sphere), vertices, n_vertices)
+    mat_w, mat_p = walls.plane_material[plane], take(state.material_id)
+    is_sphere = take(geo.is_sphere)
+    depth, normal, point = plane_contacts(walls, plane, pos, radius, is_sphere, vertices, n_vertices)
+    point = sphere_contact_point(point, pos, radius, is_sphere, depth, normal, params.pairs.overlap_share[mat_w, mat_p])
     depth = jnp.where(take(state.alive), depth, -1)
     spring = pad_row(state.wall_spring[:, :P].reshape(C * P, 3))[flat]
-    return respond(cfg.law, params.pairs, walls.plane_material[plane], take(state.material_id), depth, normal, point,
+    return respond(cfg.law, params.pairs, mat_w, mat_p, depth, normal, point,
                    Body(None, walls.plane_velocity[plane], None),
                    Body(pos, take(state.velocity), take(state.angular_velocity)),
                    take(state.mass), radius, spring, cfg.dt)
+
+
+def sphere_contact_point(point, centre, radius, is_sphere, depth, normal, share):
+    """A sphere's contact point R − share·δ from its centre along −normal (share: the part of
+    the overlap the sphere takes, :func:`~jaxbreak.world.materials.overlap_share`; 1 against
+    a rigid wall: on the wall's surface), so that its lever arm is the same against a wall
+    and against a particle of the wall's material; other shapes keep ``point``."""
+    arm = radius - jnp.maximum(depth, 0) * share
+    return jnp.where(is_sphere[..., None], centre - arm[..., None] * normal, point)
 
 
 def bucketed_plane_stage(cfg, params, state, geo, select=None):
@@ -105,6 +117,9 @@ def mesh_stage(cfg, params, state, geo, select=None, seen=None):
         walls, state.position, geo.radius, geo.is_sphere, geo.rotation, state.shape_id,
         params.shapes.features if cfg.has_polyhedra else None)
     errors = state.errors | jnp.where(mesh_overflow, ErrorCode.MESH_OVERFLOW, 0).astype(jnp.int32)
+    share = params.pairs.overlap_share[walls.patch_material[None, :], state.material_id[:, None]]
+    point = sphere_contact_point(point, state.position[:, None, :], geo.radius[:, None], geo.is_sphere[:, None],
+                                 depth, normal, share)
     depth = jnp.where(state.alive[:, None], depth, -1)
     m_eff = jnp.broadcast_to(state.mass[:, None], depth.shape)
     r_eff = jnp.broadcast_to(geo.radius[:, None], depth.shape)

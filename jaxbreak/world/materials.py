@@ -177,6 +177,17 @@ def effective_youngs_modulus(a: Material, b: Material | None) -> float:
     return 1.0 / inv
 
 
+def overlap_share(a: Material, b: Material) -> float:
+    """The part of a Hertz contact's overlap δ that body ``b`` takes, c_b / (c_a + c_b) with
+    the compliance c = (1 − ν²)/E (both bodies feel the same pressure; each surface moves by
+    its compliance times the same integral): 1 against a rigid ``a``, 1/2 for equal
+    materials whatever the radii, 1/2 when both are rigid.  A sphere's contact point is
+    R − share·δ from its centre (its lever arm), so a sphere on a sphere of radius → ∞ and
+    on a plane of the same material have the same arm."""
+    c = [0.0 if m.is_rigid else (1 - m.poisson_ratio**2) / m.youngs_modulus for m in (a, b)]
+    return 0.5 if c[0] + c[1] == 0 else c[1] / (c[0] + c[1])
+
+
 def effective_shear_modulus(a: Material, b: Material | None) -> float:
     """1/G* = 2(2−ν_a)(1+ν_a)/E_a + 2(2−ν_b)(1+ν_b)/E_b (Mindlin; b None or rigid: the term is 0)."""
     _rigid_pair(a, b)
@@ -209,6 +220,7 @@ class PairTable:
     damping: jax.Array
     youngs_eff: jax.Array
     shear_eff: jax.Array
+    overlap_share: jax.Array  # (M, M) [a, b]: the part of a contact's overlap that body b takes (1)
     density: jax.Array  # (M,) per material [kg/m^3]
 
 
@@ -228,7 +240,7 @@ def build_pair_table(materials: Sequence[Material], interactions: Mapping[tuple[
     n = len(materials)
     fields = {k: np.zeros((n, n)) for k in ("restitution", "friction", "rolling_friction", "stiffness",
                                              "tangential_ratio", "tangential_damping", "damping", "youngs_eff",
-                                             "shear_eff")}
+                                             "shear_eff", "overlap_share")}
     for i, a in enumerate(materials):
         for j, b in enumerate(materials):
             inter = interactions.get((a.name, b.name)) or interactions.get((b.name, a.name))
@@ -246,6 +258,7 @@ def build_pair_table(materials: Sequence[Material], interactions: Mapping[tuple[
             fields["damping"][i, j] = spec.pair_damping(inter.restitution, tension)
             fields["youngs_eff"][i, j] = effective_youngs_modulus(a, b)
             fields["shear_eff"][i, j] = effective_shear_modulus(a, b)
+            fields["overlap_share"][i, j] = overlap_share(a, b)
     dtype = jnp.dtype(dtype)
     return PairTable(**{k: jnp.asarray(v, dtype) for k, v in fields.items()},
                      density=jnp.asarray([m.density for m in materials], dtype))

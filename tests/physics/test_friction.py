@@ -8,7 +8,7 @@
   0.7 / 0.9, and with a pulling Hooke dashpot the force pushed along the slip.)
 * A sphere hitting a sphere 1000x its size rebounds as from a plane of the same material
   (normalised tangential rebound within 1e-3), in the sticking, mixed and sliding regimes
-  (at a speed where the stages' O(δ/R) lever-arm conventions stay below that, see V_OBLIQUE).
+  (at 1 m/s: the stages share one lever-arm convention, see V_OBLIQUE).
 
 Every case goes through the real step (wall or pair stage) as one vmapped batch per law and
 target kind (:func:`jaxbreak.scenes.collision.run_impacts`).
@@ -28,12 +28,12 @@ D = 0.01
 V_N = 1.0
 RESTITUTIONS = (0.3, 0.5, 0.7, 0.9, 1.0)
 ANGLES = (5.0, 20.0, 45.0, 70.0)       # incidence from the normal [deg]: stick ... gross sliding
-# The wall stage puts a sphere's contact point on the plane (lever arm R - δ, right for a wall
-# that does not deform), the pair stage in the middle of the overlap (R - δ/2, right for equal
-# materials): an O(δ/R) difference of the lever arm that moves the normalised rebound in the
-# mixed regime by about 2 δ_max/R (5e-3 for glass at 1 m/s).  These cases run slowly enough
-# (δ_max/R ≈ 1e-4) for it to stay well below the 1e-3 the test asks.
-V_OBLIQUE = 0.02
+# A sphere's contact point is R - s δ from its centre in walls and pairs alike (s its share of
+# the overlap by compliance, materials.overlap_share: 1/2 for equal materials), so the lever
+# arms on a plane and on a huge sphere of the same material agree; at 1 m/s (δ_max/R ≈ 3e-3
+# for Hertz, 7e-3 for Hooke) the rebounds then agree to < 2e-4 (with the old conventions,
+# R - δ on walls and R - δ/2 in pairs: up to 5.5e-3, beyond the 1e-3 asked).
+V_OBLIQUE = 1.0
 LAWS = [("hertz", True), ("hooke", True), ("hooke", False)]
 K = 1e6                                # Hooke k_n [N/m]
 # spin about y: contact-point slip 5 m/s along -x, > 3.5 μ (1+e) v_n = 2.1 m/s needed to slide

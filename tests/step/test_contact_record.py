@@ -101,7 +101,12 @@ def test_sphere_on_plate_force_is_the_law_of_the_recorded_overlap(law):
     # the recorded total force is what changed the particle's velocity (Newton's 2nd law)
     total = w["force"][:, 0].sum(1)
     np.testing.assert_allclose(total, _newton(rec, v0, MASS, cfg.dt), rtol=1e-7, atol=1e-9 * np.abs(total).max())
-    np.testing.assert_allclose(w["point"][on, 0, 0, 2], 0.0, atol=1e-15)            # on the plane
+    # the contact point: R - s δ from the centre, s the sphere's compliance share of δ (on the
+    # surface of a rigid plate; this steel one takes (1 - s) = 1.1e-3 of the overlap)
+    c = [(1 - m.poisson_ratio**2) / m.youngs_modulus for m in (mat.STEEL, P)]
+    s = c[1] / (c[0] + c[1])
+    assert 1e-4 < 1 - s < 1e-2
+    np.testing.assert_allclose(w["point"][on, 0, 0, 2], -(1 - s) * d, rtol=1e-9, atol=1e-18)
     assert (rec["n_contacts"][:, 0] == on).all()
 
 

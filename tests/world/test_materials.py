@@ -90,3 +90,16 @@ def test_tangential_damping_is_its_own_control():
 def test_bad_material_values_name_the_parameter(make, word):
     with pytest.raises(ValueError, match=word):
         make()
+
+
+def test_overlap_share_splits_the_overlap_by_compliance():
+    """s_b = c_b / (c_a + c_b), c = (1 - ν²)/E: the sphere's lever arm R - s δ (issue 11)."""
+    from jaxbreak.world.materials import Material, overlap_share, rigid
+
+    glass = Material("glass", 2500.0, 0.25, 48e9 / 2.5)
+    soft = Material("soft", 1000.0, 0.4, 1e8 / 2.8)             # E = 1e8
+    assert overlap_share(rigid(), glass) == 1.0 and overlap_share(glass, rigid()) == 0.0
+    assert overlap_share(glass, glass) == 0.5 and overlap_share(rigid(), rigid()) == 0.5
+    c_g, c_s = (1 - 0.25**2) / 48e9, (1 - 0.4**2) / 1e8
+    assert overlap_share(glass, soft) == pytest.approx(c_s / (c_g + c_s), rel=1e-12)
+    assert overlap_share(glass, soft) + overlap_share(soft, glass) == pytest.approx(1.0, rel=1e-15)
