@@ -70,6 +70,33 @@ def plane_entries(walls, position, bounding_radius, alive, capacity: int | None)
     return particle, flat % P, flat, count
 
 
+def _infinite_plane_contacts(walls, plane, position, radius, is_sphere, vertices, n_vertices):
+    """:func:`plane_contacts` of scenes whose planes are all unbounded (static
+    ``walls.bounded`` False): no bounds, edges or seams to evaluate."""
+    n = walls.plane_normal[plane]
+    c = walls.plane_point[plane]
+    height = _dot3(position - c, n)
+    sphere_depth = radius - height
+    sphere_point = position - height[:, None] * n
+    if vertices is None:
+        return sphere_depth, n, sphere_point
+    pen = -(_dot3(vertices, n[:, None, :]) - _dot3(c, n)[:, None])   # (E, V) penetration per vertex
+    if n_vertices is not None:   # padding repeats vertex 0: it must not weigh more
+        real = jnp.arange(pen.shape[1], dtype=jnp.int32)[None, :] < n_vertices[:, None]
+        pen = jnp.where(real, pen, -jnp.inf)
+    poly_depth = jnp.max(pen, axis=-1)
+    finite_pen = jnp.where(jnp.isfinite(pen), pen, 0)
+    w = jnp.maximum(pen, 0)
+    has = jnp.sum(w, axis=-1) > 0
+    # deepest vertex when nothing penetrates (only used for masking anyway)
+    w = jnp.where(has[:, None], w, jnp.where(pen == poly_depth[:, None], 1.0, 0.0).astype(w.dtype))
+    wsum = jnp.sum(w, axis=-1)
+    proj = vertices + finite_pen[..., None] * n[:, None, :]          # on the plane
+    poly_point = jnp.sum(w[..., None] * proj, axis=1) / wsum[:, None]
+    return (jnp.where(is_sphere, sphere_depth, poly_depth), n,
+            jnp.where(is_sphere[:, None], sphere_point, poly_point))
+
+
 def plane_contacts(walls, plane, position, radius, is_sphere, vertices=None, n_vertices=None):
     """Contacts of a flat list of E particle-plane entries.
 
@@ -83,6 +110,8 @@ def plane_contacts(walls, plane, position, radius, is_sphere, vertices=None, n_v
       depth (E,) [m] (<= 0: no contact), normal (E, 3) (the plane's; for a sphere past a
       free rim, from the closest rim point to its centre), point (E, 3) [m] (on the face).
     """
+    if not walls.bounded:
+        return _infinite_plane_contacts(walls, plane, position, radius, is_sphere, vertices, n_vertices)
     n = walls.plane_normal[plane]                                   # (E, 3)
     c = walls.plane_point[plane]
     u, v = walls.plane_u[plane], walls.plane_v[plane]

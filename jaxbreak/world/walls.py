@@ -173,6 +173,9 @@ class WallTable:
     patch_normal: jax.Array
     patch_velocity: jax.Array
     patch_material: jax.Array
+    #: static: whether any plane is a bounded rectangle (else the plane stage skips the
+    #: bounds, edges and seams at trace time)
+    bounded: bool = dataclasses.field(default=True, metadata=dict(static=True))
 
     @property
     def n_planes(self) -> int:
@@ -236,6 +239,7 @@ def build_wall_table(walls: Sequence[Wall], *, dtype="float32") -> WallTable:
         plane_velocity=arr([w.velocity for w in planes], (-1, 3)),
         plane_material=jnp.asarray(np.array([w.material for w in planes], np.int32).reshape(-1), jnp.int32),
         plane_open=jnp.asarray(open_edges(planes).reshape(-1, 4)),
+        bounded=any(np.any(np.isfinite(w.half_extents)) for w in planes),
         tri=jnp.asarray(np.concatenate(tris, 0) if tris else np.zeros((0, 3, 3)), f),
         tri_owner=jnp.asarray(np.concatenate(owner) if owner else np.zeros(0), jnp.int32),
         patch_normal=arr([w.normal for w in patches], (-1, 3)),
