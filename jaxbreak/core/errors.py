@@ -36,6 +36,7 @@ class ErrorCode(enum.IntFlag):
     CONTACT_OVERFLOW = 1024    # active-pair capacity exceeded (pairs whose bounding spheres overlap)
     WALL_LIST_OVERFLOW = 2048  # wall-list capacity exceeded (particle-plane entries within reach)
     PAIR_BUCKET_OVERFLOW = 4096  # more active pairs of one shape-size class than its capacity
+    RECORD_OVERFLOW = 8192     # a recorded particle had more pair contacts than contact_record's max_pairs
 
 
 _TEXT = {
@@ -52,10 +53,13 @@ _TEXT = {
     ErrorCode.CONTACT_OVERFLOW: "active-pair capacity exceeded (pairs whose bounding spheres overlap)",
     ErrorCode.WALL_LIST_OVERFLOW: "wall-list capacity exceeded (particle-plane entries within reach)",
     ErrorCode.PAIR_BUCKET_OVERFLOW: "more active pairs of one shape-size class than its pair capacity",
+    ErrorCode.RECORD_OVERFLOW: "a recorded particle had more pair contacts than contact_record's max_pairs "
+                               "(raise max_pairs)",
 }
 
 #: Bits after which the run cannot continue (the runner raises).
-FATAL = ErrorCode.NAN | ErrorCode.ESCAPED | ErrorCode.INVALID_INPUT | ErrorCode.MESH_OVERFLOW
+FATAL = (ErrorCode.NAN | ErrorCode.ESCAPED | ErrorCode.INVALID_INPUT | ErrorCode.MESH_OVERFLOW
+         | ErrorCode.RECORD_OVERFLOW)
 #: Fatal bits no capacity can cause: checked before any re-allocation (a list that missed a
 #: contact can let a particle escape, so ESCAPED is judged after the re-run instead).
 NONFINITE = ErrorCode.NAN | ErrorCode.INVALID_INPUT

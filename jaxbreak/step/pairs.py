@@ -14,14 +14,18 @@ from jaxbreak.core.compaction import pad_row
 from jaxbreak.core.errors import ErrorCode
 from jaxbreak.physics.pair_geometry import pair_contacts
 from jaxbreak.physics.response import Body, accumulate, respond
+from jaxbreak.step.contacts import pair_contacts_of
 from jaxbreak.step.forces import Forces
+from jaxbreak.step.walls import sphere_contact_point
 
 __all__ = ["pair_stage"]
 
 
-def pair_stage(cfg, params, state, geo, pairs: PairState, forces: Forces):
+def pair_stage(cfg, params, state, geo, pairs: PairState, forces: Forces, select=None):
     """Forces from particle pairs (after the broad phase): returns ``(forces, state, pairs)``
-    with the pair springs, the active-pair list and its overflow bit updated in ``pairs``."""
+    with the pair springs, the active-pair list and its overflow bit updated in ``pairs``;
+    with ``select`` (:class:`~jaxbreak.step.contacts.ContactSelection`) the selected
+    particles' pair contacts in ``forces.contacts["pair"]`` (overflow: a bit in ``state``)."""
     C = state.capacity
     nbrs, spring = pairs.nbrs, pairs.spring
     idx = nbrs.idx
@@ -36,6 +40,12 @@ def pair_stage(cfg, params, state, geo, pairs: PairState, forces: Forces):
     alive = pad_row(state.alive)
     valid = (j < C) & alive[i] & alive[j]
     depth, normal, point, class_overflow = pair_contacts(cfg, params, state, geo, i, j, valid)
+    # a sphere B's contact point at R_B - share·δ (materials.overlap_share: mid-overlap for
+    # equal materials), as against a wall: the same lever arm on a huge sphere as on a plane
+    mat_i, mat_j = pad_row(state.material_id)[i], pad_row(state.material_id)[j]
+    point = sphere_contact_point(point, pad_row(state.position)[j], pad_row(geo.radius)[j],
+                                 pad_row(geo.is_sphere)[j] & pad_row(geo.is_sphere)[i], depth, normal,
+                                 params.pairs.overlap_share[mat_i, mat_j])
     depth = jnp.where(valid, depth, -1)
     if cfg.bucketed_pairs:   # a size class's capacity exceeded: the runner grows it, re-runs
         state = state.replace(errors=state.errors | jnp.where(
@@ -54,4 +64,8 @@ def pair_stage(cfg, params, state, geo, pairs: PairState, forces: Forces):
     # candidates not evaluated cannot touch: their springs are dropped (zero)
     spring = jnp.zeros((C * K, 3), r.spring.dtype).at[flat].set(r.spring, mode="drop").reshape(C, K, 3)
     pairs = dataclasses.replace(pairs, nbrs=nbrs, spring=spring, active_slots=slots, max_active=max_active)
-    return forces.add(*out), state, pairs
+    forces = forces.add(*out)
+    if select is not None:
+        seen, bits = pair_contacts_of(select, i, j, r, C)
+        forces, state = forces.with_contacts("pair", seen), state.replace(errors=state.errors | bits)
+    return forces, state, pairs

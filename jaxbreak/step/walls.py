@@ -10,9 +10,10 @@ from jaxbreak.core.errors import ErrorCode
 from jaxbreak.physics.meshes import mesh_contacts
 from jaxbreak.physics.planes import plane_contacts, plane_entries, plane_reach
 from jaxbreak.physics.response import Body, accumulate, respond
+from jaxbreak.step import contacts as rec
 from jaxbreak.step.forces import Forces
 
-__all__ = ["wall_stage", "plane_stage", "mesh_stage"]
+__all__ = ["wall_stage", "plane_stage", "mesh_stage", "sphere_contact_point"]
 
 
 def _plane_entries_response(cfg, params, state, geo, part, plane, flat, vertices, n_vertices):
@@ -22,16 +23,28 @@ def _plane_entries_response(cfg, params, state, geo, part, plane, flat, vertices
     take = lambda x: pad_row(x)[part]
     pos = take(state.position)
     radius = take(geo.radius)
-    depth, normal, point = plane_contacts(walls, plane, pos, radius, take(geo.is_sphere), vertices, n_vertices)
+    mat_w, mat_p = walls.plane_material[plane], take(state.material_id)
+    is_sphere = take(geo.is_sphere)
+    depth, normal, point = plane_contacts(walls, plane, pos, radius, is_sphere, vertices, n_vertices)
+    point = sphere_contact_point(point, pos, radius, is_sphere, depth, normal, params.pairs.overlap_share[mat_w, mat_p])
     depth = jnp.where(take(state.alive), depth, -1)
     spring = pad_row(state.wall_spring[:, :P].reshape(C * P, 3))[flat]
-    return respond(cfg.law, params.pairs, walls.plane_material[plane], take(state.material_id), depth, normal, point,
+    return respond(cfg.law, params.pairs, mat_w, mat_p, depth, normal, point,
                    Body(None, walls.plane_velocity[plane], None),
                    Body(pos, take(state.velocity), take(state.angular_velocity)),
                    take(state.mass), radius, spring, cfg.dt)
 
 
-def bucketed_plane_stage(cfg, params, state, geo):
+def sphere_contact_point(point, centre, radius, is_sphere, depth, normal, share):
+    """A sphere's contact point R − share·δ from its centre along −normal (share: the part of
+    the overlap the sphere takes, :func:`~jaxbreak.world.materials.overlap_share`; 1 against
+    a rigid wall: on the wall's surface), so that its lever arm is the same against a wall
+    and against a particle of the wall's material; other shapes keep ``point``."""
+    arm = radius - jnp.maximum(depth, 0) * share
+    return jnp.where(is_sphere[..., None], centre - arm[..., None] * normal, point)
+
+
+def bucketed_plane_stage(cfg, params, state, geo, select=None):
     """Planes, one list per vertex bucket (``cfg.vertex_buckets``): the entries of shapes of
     bucket b are evaluated with that bucket's V_b vertices only, so a fragment never pays
     for a parent's geometry.  Each bucket's list holds ``cfg.wall_capacity[b]`` entries
@@ -42,7 +55,7 @@ def bucketed_plane_stage(cfg, params, state, geo):
     errors = state.errors
     reach = plane_reach(walls, state.position, geo.radius, state.alive)          # (C, P)
     bucket = shapes.vertex_bucket[state.shape_id]
-    totals = None
+    totals = seen = None
     springs = jnp.zeros((C * P, 3), state.dtype)
     for b, capacity in enumerate(cfg.wall_capacity):
         flat, count = compact_mask(reach & (bucket == b)[:, None], capacity)
@@ -55,18 +68,22 @@ def bucketed_plane_stage(cfg, params, state, geo):
         out = accumulate(part, r.force, r.torque_b, r.normal_force, r.touching, C)
         totals = out if totals is None else tuple(a + x for a, x in zip(totals, out))
         springs = springs.at[flat].set(r.spring, mode="drop")      # buckets are disjoint
-    return totals, springs.reshape(C, P, 3), errors
+        if select is not None:
+            seen = rec.wall_contacts(select, part, plane, r, C, cfg.n_walls, seen)
+    return totals, springs.reshape(C, P, 3), errors, seen
 
 
-def plane_stage(cfg, params, state, geo, wall_list=None):
+def plane_stage(cfg, params, state, geo, wall_list=None, select=None):
     """Planes on ``wall_list`` (flat entries selected at the last neighbour-list build, see
     :func:`jaxbreak.broadphase.contact_lists.broad_phase`), else on the entries whose
     bounding sphere reaches a plane now (``cfg.wall_capacity``), else on all C x P.
 
-    Returns ``((force, torque, cf, n_contacts), springs (C, P, 3), errors)``.
+    Returns ``((force, torque, cf, n_contacts), springs (C, P, 3), errors, contacts)``:
+    ``contacts`` the (S, W, ...) wall contacts of the particles of ``select``
+    (:class:`~jaxbreak.step.contacts.ContactSelection`), None without it.
     """
     if cfg.vertex_buckets is not None and wall_list is None:
-        return bucketed_plane_stage(cfg, params, state, geo)
+        return bucketed_plane_stage(cfg, params, state, geo, select)
     walls = params.walls
     C, P = state.capacity, cfg.n_planes
     errors = state.errors
@@ -85,19 +102,24 @@ def plane_stage(cfg, params, state, geo, wall_list=None):
     out = accumulate(part, r.force, r.torque_b, r.normal_force, r.touching, C)
     # entries not evaluated cannot touch: their springs are dropped (zero)
     springs = jnp.zeros((C * P, 3), r.spring.dtype).at[flat].set(r.spring, mode="drop").reshape(C, P, 3)
-    return out, springs, errors
+    seen = None if select is None else rec.wall_contacts(select, part, plane, r, C, cfg.n_walls)
+    return out, springs, errors, seen
 
 
-def mesh_stage(cfg, params, state, geo):
+def mesh_stage(cfg, params, state, geo, select=None, seen=None):
     """Triangle-mesh patches (dense over C x Q; at most a few candidate triangles each).
 
-    Returns ``((force, torque, cf, n_contacts), springs (C, Q, 3), errors)``.
+    Returns ``((force, torque, cf, n_contacts), springs (C, Q, 3), errors, contacts)``
+    (``contacts``: ``seen`` with the patches' columns P.. filled, see :func:`plane_stage`).
     """
     walls, P = params.walls, cfg.n_planes
     depth, normal, point, mesh_overflow = mesh_contacts(
         walls, state.position, geo.radius, geo.is_sphere, geo.rotation, state.shape_id,
         params.shapes.features if cfg.has_polyhedra else None)
     errors = state.errors | jnp.where(mesh_overflow, ErrorCode.MESH_OVERFLOW, 0).astype(jnp.int32)
+    share = params.pairs.overlap_share[walls.patch_material[None, :], state.material_id[:, None]]
+    point = sphere_contact_point(point, state.position[:, None, :], geo.radius[:, None], geo.is_sphere[:, None],
+                                 depth, normal, share)
     depth = jnp.where(state.alive[:, None], depth, -1)
     m_eff = jnp.broadcast_to(state.mass[:, None], depth.shape)
     r_eff = jnp.broadcast_to(geo.radius[:, None], depth.shape)
@@ -107,20 +129,30 @@ def mesh_stage(cfg, params, state, geo):
                 m_eff, r_eff, state.wall_spring[:, P:], cfg.dt)
     out = (jnp.sum(r.force, axis=1), jnp.sum(r.torque_b, axis=1), jnp.sum(jnp.maximum(r.normal_force, 0), axis=1),
            jnp.sum(r.touching, axis=1, dtype=jnp.int32))
-    return out, r.spring, errors
+    if select is not None:
+        C, Q = depth.shape
+        part = jnp.repeat(jnp.arange(C, dtype=jnp.int32), Q)
+        wall = jnp.tile(P + jnp.arange(Q, dtype=jnp.int32), C)
+        seen = rec.wall_contacts(select, part, wall, rec.flat_response(r), C, cfg.n_walls, seen)
+    return out, r.spring, errors, seen
 
 
-def wall_stage(cfg, params, state, geo, pairs, forces: Forces):
+def wall_stage(cfg, params, state, geo, pairs, forces: Forces, select=None):
     """Forces from every wall kind the scene has: returns ``(forces, state, pairs)`` with
-    the wall springs and error bits updated in ``state``."""
+    the wall springs and error bits updated in ``state``; with ``select`` (a static
+    :class:`~jaxbreak.step.contacts.ContactSelection`) ``forces.contacts["wall"]`` holds
+    the selected particles' wall contacts (S, W, ...)."""
     springs = []
+    seen = None
     if cfg.n_planes:
         wall_list = pairs.wall_slots if pairs is not None else None
-        out, s, errors = plane_stage(cfg, params, state, geo, wall_list)
+        out, s, errors, seen = plane_stage(cfg, params, state, geo, wall_list, select)
         forces, state = forces.add(*out), state.replace(errors=errors)
         springs.append(s)
     if cfg.n_patches:
-        out, s, errors = mesh_stage(cfg, params, state, geo)
+        out, s, errors, seen = mesh_stage(cfg, params, state, geo, select, seen)
         forces, state = forces.add(*out), state.replace(errors=errors)
         springs.append(s)
+    if select is not None:
+        forces = forces.with_contacts("wall", seen)
     return forces, state.replace(wall_spring=jnp.concatenate(springs, 1)), pairs
