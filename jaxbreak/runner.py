@@ -142,7 +142,8 @@ class _Capacity:
     window by size buckets when breakage runs out of free slots (never past ``limit``)."""
 
     def __init__(self, scene, state, option, initial, max_capacity):
-        self.growing = bool(scene.effects.breakage) and option is not None
+        # breakage and a feed take free slots (SLOT_OVERFLOW + slots_needed: grow, re-run)
+        self.growing = bool(scene.effects.breakage or scene.effects.feed) and option is not None
         self.fixed = isinstance(option, int) and not isinstance(option, bool)
         if option is not None and not self.fixed and option != "auto":
             raise ValueError(f"capacity must be 'auto', None or a positive integer, got {option!r}")

@@ -8,7 +8,8 @@ One step (leapfrog / symplectic Euler, as LIGGGHTS' velocity Verlet with one for
 4. gravity
 5. kick and drift: v_{n+1/2} = v_{n-1/2} + F/m Δt, L += τ Δt, x_{n+1} = x_n + v Δt, rotation
 6. breakage (if declared, paper §5)
-7. checks (sticky error bits)
+7. outlet, then feed (if declared: particles leave / enter the scene, :mod:`jaxbreak.step.flow`)
+8. checks (sticky error bits)
 
 Each stage is switched on or off at trace time by :class:`~jaxbreak.world.scene.Effects`
 (static), so a scene pays only for what it declares.  Contact stages share one signature,
@@ -23,7 +24,9 @@ import jax.numpy as jnp
 from jaxbreak.breakage.stage import breakage_stage
 from jaxbreak.broadphase.contact_lists import broad_phase
 from jaxbreak.step.checks import check_stage
+from jaxbreak.step.flow import feed_stage, outlet_stage
 from jaxbreak.step.forces import Forces, particle_geometry
+from jaxbreak.step.impacts import attribute_breakage
 from jaxbreak.step.integrate import gravity_stage, integrate_stage
 from jaxbreak.step.pairs import pair_stage
 from jaxbreak.step.walls import wall_stage
@@ -51,7 +54,13 @@ def make_step(cfg) -> Callable:
             forces = gravity_stage(cfg, params, state, forces)
         state = integrate_stage(cfg, state, forces)
         if e.breakage:
-            state = breakage_stage(cfg, params, state)
+            before, state = state, breakage_stage(cfg, params, state)
+            if e.impacts:
+                state = attribute_breakage(before, state)
+        if e.outlet:
+            state = outlet_stage(cfg, params, state)
+        if e.feed:
+            state = feed_stage(cfg, params, state)
         state = check_stage(cfg, state)
         state = state.replace(step=state.step + 1, time=state.time + jnp.asarray(cfg.dt, state.dtype))
         return state, pairs, forces.n_contacts

@@ -11,12 +11,21 @@ from jaxbreak.physics.meshes import mesh_contacts
 from jaxbreak.physics.planes import plane_contacts, plane_entries, plane_reach
 from jaxbreak.physics.response import Body, accumulate, respond
 from jaxbreak.step.forces import Forces
+from jaxbreak.step.impacts import impact_update
 
 __all__ = ["wall_stage", "plane_stage", "mesh_stage"]
 
 
+def approach_speed(normal, point, position, velocity, angular_velocity, wall_velocity):
+    """Speed [m/s] at which the particle's contact point approaches the wall along its
+    normal (``normal`` points from the wall to the particle; > 0: approaching)."""
+    v_rel = velocity + jnp.cross(angular_velocity, point - position) - wall_velocity
+    return -quat.dot3(v_rel, normal)
+
+
 def _plane_entries_response(cfg, params, state, geo, part, plane, flat, vertices, n_vertices):
-    """Contacts and response of the particle-plane entries ``part``/``plane``/``flat``."""
+    """Contacts and response of the particle-plane entries ``part``/``plane``/``flat``:
+    ``(response, approach speed)``."""
     walls = params.walls
     C, P = state.capacity, cfg.n_planes
     take = lambda x: pad_row(x)[part]
@@ -25,10 +34,16 @@ def _plane_entries_response(cfg, params, state, geo, part, plane, flat, vertices
     depth, normal, point = plane_contacts(walls, plane, pos, radius, take(geo.is_sphere), vertices, n_vertices)
     depth = jnp.where(take(state.alive), depth, -1)
     spring = pad_row(state.wall_spring[:, :P].reshape(C * P, 3))[flat]
-    return respond(cfg.law, params.pairs, walls.plane_material[plane], take(state.material_id), depth, normal, point,
-                   Body(None, walls.plane_velocity[plane], None),
-                   Body(pos, take(state.velocity), take(state.angular_velocity)),
-                   take(state.mass), radius, spring, cfg.dt)
+    vel, omega = take(state.velocity), take(state.angular_velocity)
+    r = respond(cfg.law, params.pairs, walls.plane_material[plane], take(state.material_id), depth, normal, point,
+                Body(None, walls.plane_velocity[plane], None), Body(pos, vel, omega),
+                take(state.mass), radius, spring, cfg.dt)
+    return r, approach_speed(normal, point, pos, vel, omega, walls.plane_velocity[plane])
+
+
+def _dense(flat, values, C, P, fill):
+    """(C, P) array of per-entry ``values`` at flat entries ``i P + p`` (others ``fill``)."""
+    return jnp.full((C * P,), fill, values.dtype).at[flat].set(values, mode="drop").reshape(C, P)
 
 
 def bucketed_plane_stage(cfg, params, state, geo):
@@ -44,6 +59,8 @@ def bucketed_plane_stage(cfg, params, state, geo):
     bucket = shapes.vertex_bucket[state.shape_id]
     totals = None
     springs = jnp.zeros((C * P, 3), state.dtype)
+    touch = jnp.zeros((C, P), bool)
+    speed = jnp.zeros((C, P), state.dtype)
     for b, capacity in enumerate(cfg.wall_capacity):
         flat, count = compact_mask(reach & (bucket == b)[:, None], capacity)
         errors = errors | jnp.where(count > capacity, ErrorCode.WALL_OVERFLOW, 0).astype(jnp.int32)
@@ -51,11 +68,13 @@ def bucketed_plane_stage(cfg, params, state, geo):
         sid = pad_row(state.shape_id)[part]
         rot = quat.to_matrix(pad_row(state.orientation)[part])
         verts = pad_row(state.position)[part][:, None, :] + quat.matvec(rot[:, None], shapes.bucket_vertices[b][sid])
-        r = _plane_entries_response(cfg, params, state, geo, part, plane, flat, verts, shapes.n_vertices[sid])
+        r, vn = _plane_entries_response(cfg, params, state, geo, part, plane, flat, verts, shapes.n_vertices[sid])
         out = accumulate(part, r.force, r.torque_b, r.normal_force, r.touching, C)
         totals = out if totals is None else tuple(a + x for a, x in zip(totals, out))
         springs = springs.at[flat].set(r.spring, mode="drop")      # buckets are disjoint
-    return totals, springs.reshape(C, P, 3), errors
+        touch = touch | _dense(flat, r.touching, C, P, False)
+        speed = speed + _dense(flat, vn, C, P, 0)
+    return totals, springs.reshape(C, P, 3), errors, (touch, speed)
 
 
 def plane_stage(cfg, params, state, geo, wall_list=None):
@@ -63,7 +82,9 @@ def plane_stage(cfg, params, state, geo, wall_list=None):
     :func:`jaxbreak.broadphase.contact_lists.broad_phase`), else on the entries whose
     bounding sphere reaches a plane now (``cfg.wall_capacity``), else on all C x P.
 
-    Returns ``((force, torque, cf, n_contacts), springs (C, P, 3), errors)``.
+    Returns ``((force, torque, cf, n_contacts), springs (C, P, 3), errors, (touching (C, P)
+    bool, approach speed (C, P) [m/s]))`` (the last pair feeds the impact statistics;
+    unused, it is removed by the compiler).
     """
     if cfg.vertex_buckets is not None and wall_list is None:
         return bucketed_plane_stage(cfg, params, state, geo)
@@ -81,17 +102,18 @@ def plane_stage(cfg, params, state, geo, wall_list=None):
     if geo.vertices is not None:
         verts = pad_row(geo.vertices)[part]
         n_verts = params.shapes.n_vertices[pad_row(state.shape_id)[part]]
-    r = _plane_entries_response(cfg, params, state, geo, part, plane, flat, verts, n_verts)
+    r, vn = _plane_entries_response(cfg, params, state, geo, part, plane, flat, verts, n_verts)
     out = accumulate(part, r.force, r.torque_b, r.normal_force, r.touching, C)
     # entries not evaluated cannot touch: their springs are dropped (zero)
     springs = jnp.zeros((C * P, 3), r.spring.dtype).at[flat].set(r.spring, mode="drop").reshape(C, P, 3)
-    return out, springs, errors
+    return out, springs, errors, (_dense(flat, r.touching, C, P, False), _dense(flat, vn, C, P, 0))
 
 
 def mesh_stage(cfg, params, state, geo):
     """Triangle-mesh patches (dense over C x Q; at most a few candidate triangles each).
 
-    Returns ``((force, torque, cf, n_contacts), springs (C, Q, 3), errors)``.
+    Returns ``((force, torque, cf, n_contacts), springs (C, Q, 3), errors, (touching (C, Q),
+    approach speed (C, Q) [m/s]))``.
     """
     walls, P = params.walls, cfg.n_planes
     depth, normal, point, mesh_overflow = mesh_contacts(
@@ -107,20 +129,29 @@ def mesh_stage(cfg, params, state, geo):
                 m_eff, r_eff, state.wall_spring[:, P:], cfg.dt)
     out = (jnp.sum(r.force, axis=1), jnp.sum(r.torque_b, axis=1), jnp.sum(jnp.maximum(r.normal_force, 0), axis=1),
            jnp.sum(r.touching, axis=1, dtype=jnp.int32))
-    return out, r.spring, errors
+    vn = approach_speed(normal, point, state.position[:, None, :], state.velocity[:, None, :],
+                        state.angular_velocity[:, None, :], walls.patch_velocity[None])
+    return out, r.spring, errors, (r.touching, vn)
 
 
 def wall_stage(cfg, params, state, geo, pairs, forces: Forces):
     """Forces from every wall kind the scene has: returns ``(forces, state, pairs)`` with
     the wall springs and error bits updated in ``state``."""
-    springs = []
+    springs, contacts = [], []
     if cfg.n_planes:
         wall_list = pairs.wall_slots if pairs is not None else None
-        out, s, errors = plane_stage(cfg, params, state, geo, wall_list)
+        out, s, errors, c = plane_stage(cfg, params, state, geo, wall_list)
         forces, state = forces.add(*out), state.replace(errors=errors)
         springs.append(s)
+        contacts.append(c)
     if cfg.n_patches:
-        out, s, errors = mesh_stage(cfg, params, state, geo)
+        out, s, errors, c = mesh_stage(cfg, params, state, geo)
         forces, state = forces.add(*out), state.replace(errors=errors)
         springs.append(s)
-    return forces, state.replace(wall_spring=jnp.concatenate(springs, 1)), pairs
+        contacts.append(c)
+    state = state.replace(wall_spring=jnp.concatenate(springs, 1))
+    if cfg.impact_edges is not None:
+        touching = jnp.concatenate([c[0] for c in contacts], 1)
+        speed = jnp.concatenate([c[1] for c in contacts], 1)
+        state = impact_update(cfg, state, touching, speed)
+    return forces, state, pairs

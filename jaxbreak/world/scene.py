@@ -32,6 +32,9 @@ class Effects:
     rolling_friction: bool = False
     rotation: bool = True
     breakage: bool = False
+    feed: bool = False          # continuous inflow (Scene.feed, step.flow.feed_stage)
+    outlet: bool = False        # outlet box: particles reaching it leave and are counted
+    impacts: bool = False       # wall-impact statistics (Scene.impacts, step.impacts)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,6 +56,9 @@ class StepConfig:
     #                                            a tuple: one capacity per vertex bucket)
     vertex_buckets: tuple | None = None  # padded vertex counts of the shape buckets the plane stage
     #                                      evaluates separately (None: one padded table)
+    feed: object | None = None          # jaxbreak.world.flow.FeedConfig
+    outlet: tuple | None = None         # ((3,), (3,)) outlet box [m]
+    impact_edges: tuple | None = None   # impact-energy bin edges [J] (wall-impact statistics)
 
     @property
     def n_walls(self) -> int:
@@ -108,6 +114,9 @@ class Scene:
     breakage: object | None = None      # jaxbreak.breakage.BreakageSetup
     neighbor_skin: float | None = None
     exact_polyhedra: bool = True
+    feed: object | None = None          # jaxbreak.world.flow.FeedSpec (with effects.feed)
+    outlet: object | None = None        # jaxbreak.world.flow.OutletSpec (with effects.outlet)
+    impacts: object | None = None       # jaxbreak.world.flow.ImpactSpec (effects.impacts; None: default bins)
 
     def __post_init__(self):
         if not (isinstance(self.dt, (int, float)) and math.isfinite(self.dt) and self.dt > 0):
@@ -123,6 +132,18 @@ class Scene:
                 raise ValueError(f"wall {w.name!r} has material id {w.material}, expected 0..{len(self.materials) - 1}")
         if self.effects.breakage and self.breakage is None:
             raise ValueError("effects.breakage is set but the scene has no breakage setup")
+        if self.effects.feed and self.feed is None:
+            raise ValueError("effects.feed is set but the scene has no feed (a jaxbreak.world.flow.FeedSpec)")
+        if self.effects.outlet and self.outlet is None:
+            raise ValueError("effects.outlet is set but the scene has no outlet (a jaxbreak.world.flow.OutletSpec)")
+        if self.effects.impacts and not (self.effects.walls and self.walls):
+            raise ValueError("effects.impacts needs walls (effects.walls and at least one wall)")
+        if self.effects.feed:
+            from jaxbreak.world.flow import FeedConfig
+
+            if not 0 <= self.feed.material < len(self.materials):
+                raise ValueError(f"feed material {self.feed.material} is not a material of the scene")
+            self._feed_config = FeedConfig.from_spec(self.feed, self.all_shapes, [m.density for m in self.materials])
         self.pairs = mat.build_pair_table(self.materials, self.interactions, law=self.law, tension=self.tension,
                                           stiffness=self.stiffness, dtype=self.dtype)
         self._check_time_step()
@@ -197,7 +218,21 @@ class Scene:
             breakage=self.breakage.config if (e.breakage and self.breakage is not None) else None,
             exact_polyhedra=self.exact_polyhedra,
             vertex_buckets=self._vertex_buckets(),
+            feed=self._feed_config if e.feed else None,
+            outlet=self.outlet.box if e.outlet else None,
+            impact_edges=self._impact_spec().energy_edges if e.impacts else None,
         )
+
+    def _impact_spec(self):
+        from jaxbreak.world.flow import ImpactSpec
+
+        return self.impacts if self.impacts is not None else ImpactSpec()
+
+    @property
+    def wall_names(self) -> list:
+        """Wall names in the wall table's order (planes first, then mesh patches): the wall
+        axis of the wall springs and of the impact statistics."""
+        return [w.name for w in self.walls if w.kind == "plane"] + [w.name for w in self.walls if w.kind == "mesh"]
 
     def _vertex_buckets(self):
         """Shape buckets by vertex count for the per-step plane stage (scenes of polyhedra of
@@ -228,8 +263,23 @@ class Scene:
 
         if material_id is None:
             material_id = self.particle_materials[0]
-        return make_state(capacity=capacity, shapes=self.all_shapes,
-                          densities=[m.density for m in self.materials], position=position,
-                          shape_id=shape_id, material_id=material_id,
-                          n_walls=len(self.walls) if self.effects.walls else 0,
-                          seed=seed, dtype=self.dtype, **kwargs)
+        state = make_state(capacity=capacity, shapes=self.all_shapes,
+                           densities=[m.density for m in self.materials], position=position,
+                           shape_id=shape_id, material_id=material_id,
+                           n_walls=len(self.walls) if self.effects.walls else 0,
+                           seed=seed, dtype=self.dtype, **kwargs)
+        return self.attach_accounting(state)
+
+    def attach_accounting(self, state):
+        """``state`` with the feed/outlet accounting and impact statistics the scene's
+        effects need (zeroed; a state that has them keeps them)."""
+        from jaxbreak.world.flow import init_flow, init_impacts
+
+        e = self.effects
+        if (e.feed or e.outlet) and state.flow is None:
+            n_feed = len(self.feed.shape_ids) if e.feed else 0
+            state = state.replace(flow=init_flow(n_feed, len(self.all_shapes)))
+        if e.impacts and state.impacts is None:
+            state = state.replace(impacts=init_impacts(state.capacity, len(self.walls),
+                                                       len(self._impact_spec().energy_edges) - 1, state.dtype))
+        return state

@@ -44,8 +44,11 @@ class ParticleState:
       wall_spring: (C, W, 3) tangential spring per particle-wall pair [m].
       step: () int32;  time: () [s];  errors: () int32 sticky :class:`ErrorCode` bits.
       breakage_events: () int32 number of particle replacements so far.
-      slots_needed: () int32 the most slots breakage has asked for when it ran out of free
-        slots (0: never); the runner grows the capacity to fit it and re-runs the chunk.
+      slots_needed: () int32 the most slots breakage (or a feed) has asked for when it ran
+        out of free slots (0: never); the runner grows the capacity to fit it and re-runs the chunk.
+      flow: :class:`~jaxbreak.world.flow.FlowState` feed/outlet accounting, or None (scenes
+        without a feed or outlet).
+      impacts: :class:`~jaxbreak.world.flow.ImpactState` wall-impact statistics, or None.
     """
 
     position: jax.Array
@@ -70,6 +73,8 @@ class ParticleState:
     errors: jax.Array
     breakage_events: jax.Array
     slots_needed: jax.Array
+    flow: object = None
+    impacts: object = None
 
     @property
     def capacity(self) -> int:
@@ -270,4 +275,8 @@ def resize_state(state: ParticleState, capacity: int) -> ParticleState:
         fill = _DEAD.get(name, 0)
         pad = jnp.broadcast_to(jnp.asarray(fill, x.dtype), shape)
         changes[name] = jnp.concatenate([x, pad], axis=batch)
+    if state.impacts is not None:
+        from jaxbreak.world.flow import resize_impacts
+
+        changes["impacts"] = resize_impacts(state.impacts, capacity, batch)
     return state.replace(**changes)

@@ -1,0 +1,61 @@
+"""Wall-impact statistics (what Rocky and EDEM call collision statistics), inside the step.
+
+An impact on wall w is the start of a particle-wall contact: the pair (i, w) did not touch
+in the previous step's wall stage and touches now (depth > 0).  Each impact is counted
+once, with the energy ``½ m_i v_n²`` [J], v_n the approach speed of the contact point along
+the wall normal at the first touching step (relative to a moving wall), into a histogram
+of ``cfg.impact_edges`` per wall (one bin below the first edge, one above the last).
+Breakage events are attributed to the wall of the breaking particle's last impact (a
+fragment keeps its parent's slot for fragment 0 only; the other fragments start with no
+wall, so a later breakage of theirs counts under "none" until they hit a wall).
+Fragments and inserted particles start with no contact: their first wall contact counts.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+
+__all__ = ["impact_update", "attribute_breakage"]
+
+
+def impact_update(cfg, state, touching, speed):
+    """Count the contacts that start in this step.
+
+    Args:
+      touching: (C, W) bool particle-wall contact now (alive particles only).
+      speed: (C, W) approach speed at the contact point [m/s] (> 0 approaching).
+    """
+    imp = state.impacts
+    C, W = touching.shape
+    touching = touching & state.alive[:, None]
+    start = touching & ~imp.touching
+    v = jnp.maximum(speed, 0)
+    energy = 0.5 * state.mass[:, None] * v * v
+    edges = jnp.asarray(cfg.impact_edges, energy.dtype)
+    nb = imp.histogram.shape[1]
+    b = jnp.searchsorted(edges, energy, side="right").astype(jnp.int32)        # 0 .. NB + 1
+    cell = jnp.where(start, jnp.arange(W, dtype=jnp.int32)[None, :] * nb + b, W * nb).reshape(-1)
+    hist = imp.histogram.reshape(-1).at[cell].add(1, mode="drop").reshape(W, nb)
+    any_start = jnp.any(start, axis=1)
+    first = jnp.argmax(start, axis=1).astype(jnp.int32)
+    return state.replace(impacts=dataclasses.replace(
+        imp, touching=touching, histogram=hist,
+        n_impacts=imp.n_impacts + jnp.sum(start, axis=0, dtype=jnp.int32),
+        energy_sum=imp.energy_sum + jnp.sum(jnp.where(start, energy, 0), axis=0),
+        last_wall=jnp.where(any_start, first, imp.last_wall)))
+
+
+def attribute_breakage(before, after):
+    """After the breakage stage: count each breakage event (a parent slot alive before and
+    after whose level changed) at the wall of the parent's last impact; slots that became
+    alive (fragments) start with no wall and no contact."""
+    imp = after.impacts
+    W = imp.n_impacts.shape[0]
+    broke = before.alive & after.alive & (after.level != before.level)
+    wall = jnp.where(imp.last_wall >= 0, imp.last_wall, W)
+    breakage = imp.breakage + jnp.zeros(W + 1, jnp.int32).at[wall].add(broke.astype(jnp.int32))
+    new = after.alive & ~before.alive
+    return after.replace(impacts=dataclasses.replace(
+        imp, breakage=breakage, last_wall=jnp.where(new, -1, imp.last_wall),
+        touching=imp.touching & ~new[:, None]))
