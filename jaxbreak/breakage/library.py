@@ -24,7 +24,7 @@ from jaxbreak.core.validation import positive_int as _positive_int
 from jaxbreak.core.validation import positive_number as _positive
 from jaxbreak.world.shapes import ShapeTemplate, uv_sphere
 
-__all__ = ["LibraryShape", "Pattern", "PatternLibrary", "build_library", "to_device_tables"]
+__all__ = ["LibraryShape", "Pattern", "PatternLibrary", "build_library", "merge_libraries", "initial_shapes", "to_device_tables"]
 
 
 # --------------------------------------------------------------------------- library
@@ -327,6 +327,46 @@ def build_library(parent: ShapeTemplate, *, density: float, size_classes: Sequen
         raise RuntimeError("fragment names are not unique")
     ordered = [patterns[key] for key in sorted(patterns)]
     return PatternLibrary(shapes, ordered, labels, initial_class, density, levels, seed, offset)
+
+
+def merge_libraries(libraries: Sequence[PatternLibrary]) -> PatternLibrary:
+    """One library of several initial particles (a particle mix): the shapes of
+    ``libraries[0]``, then those of ``libraries[1]``, ... (shape and fragment indices of
+    library k offset by the shapes before it), the patterns likewise.  The libraries must
+    share size classes, density and levels; each keeps its own initial class (the merged
+    ``initial_class`` is the first library's, the coarsest).  The initial particle of
+    library k is shape ``sum(len(l.shapes) for l in libraries[:k])``
+    (:func:`initial_shapes`).  Shape names must be unique (give the parents distinct names).
+    """
+    libraries = list(libraries)
+    if not libraries:
+        raise ValueError("libraries must hold at least one PatternLibrary")
+    if len(libraries) == 1:
+        return libraries[0]
+    first = libraries[0]
+    for k, lib in enumerate(libraries[1:], 1):
+        if tuple(lib.size_classes) != tuple(first.size_classes):
+            raise ValueError(f"libraries[{k}] has size classes {list(lib.size_classes)}, libraries[0] "
+                             f"{list(first.size_classes)}: a mix needs one set of classes")
+        if lib.density != first.density or lib.levels != first.levels:
+            raise ValueError(f"libraries[{k}] differs from libraries[0] in density or levels")
+    shapes, patterns, base = [], [], 0
+    for lib in libraries:
+        for s in lib.shapes:
+            shapes.append(dataclasses.replace(s, parent=s.parent + base if s.parent >= 0 else -1))
+        for p in lib.patterns:
+            patterns.append(dataclasses.replace(p, parent=p.parent + base, fragments=np.asarray(p.fragments) + base))
+        base += len(lib.shapes)
+    names = [s.name for s in shapes]
+    if len(set(names)) != len(names):
+        raise ValueError("libraries: shape names repeat across the libraries (name the initial particles apart)")
+    return PatternLibrary(shapes, patterns, tuple(first.size_classes), first.initial_class, first.density,
+                          first.levels, first.seed, first.explosion_offset)
+
+
+def initial_shapes(library: PatternLibrary) -> list[int]:
+    """Indices of the initial particles (parent -1) of a (merged) library."""
+    return [k for k, s in enumerate(library.shapes) if s.parent < 0]
 
 
 def to_device_tables(library: PatternLibrary) -> dict[str, np.ndarray]:

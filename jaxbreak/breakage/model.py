@@ -62,6 +62,7 @@ __all__ = [
     "BreakageModel",
     "BreakageTable",
     "ROW_SUM_TOLERANCE",
+    "chute_mix_model",
     "data_path",
     "default_model",
     "dumps_model_dict",
@@ -83,6 +84,7 @@ __all__ = [
 ROW_SUM_TOLERANCE = 1e-9
 
 _DEFAULT_MODEL_RESOURCE = "sinter_example_model.json"
+_CHUTE_MIX_MODEL_RESOURCE = "chute_mix_example_model.json"
 _TOP_LEVEL_KEYS = (
     "size_classes",
     "initial_class",
@@ -572,6 +574,16 @@ def default_model() -> BreakageModel:
     Use it for demos and tests, not for predictions.
     """
     with open(data_path(_DEFAULT_MODEL_RESOURCE), encoding="utf-8") as fh:
+        return _model_from_dict(json.load(fh))
+
+
+def chute_mix_model() -> BreakageModel:
+    """The embedded ILLUSTRATIVE model of the chute's 25/40/50 mm mix
+    ``jaxbreak/data/chute_mix_example_model.json``: one probability table per initial class
+    (40-50 the primary one, 25-40 and 16-25 in ``initial_classes``), the Table 5 mix, made-up
+    numbers (NOT measurements; see its provenance).  Its force law is a placeholder that the
+    chute scene replaces by the analytic Hooke law of its own stiffness."""
+    with open(data_path(_CHUTE_MIX_MODEL_RESOURCE), encoding="utf-8") as fh:
         return _model_from_dict(json.load(fh))
 
 

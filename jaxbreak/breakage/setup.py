@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxbreak.breakage.library import to_device_tables
+from jaxbreak.breakage.library import merge_libraries, to_device_tables
 
 __all__ = ["BreakageConfig", "BreakageTables", "BreakageSetup", "class_tables"]
 
@@ -97,7 +97,10 @@ class BreakageSetup:
 
     Attributes:
       library: a :class:`jaxbreak.breakage.library.PatternLibrary`; its shapes ARE the scene's
-        shapes (shape id = library index).
+        shapes (shape id = library index).  A particle mix: a list of libraries, one per
+        initial particle (each with its own initial class), merged by
+        :func:`~jaxbreak.breakage.library.merge_libraries` (the model then needs a table per
+        initial class, ``initial_classes``).
       model: a :class:`jaxbreak.breakage.model.BreakageModel` with the same size classes.
       delay: breakage delay [steps].
       velocity_factor: "factor" correction: post-breakage velocities multiplied by it.
@@ -119,6 +122,8 @@ class BreakageSetup:
             raise ValueError(f"velocity_factor must be in (0, 1], got {self.velocity_factor!r}")
         if self.surface_energy is not None and not (self.surface_energy >= 0):
             raise ValueError(f"surface_energy must be >= 0 J/m^2, got {self.surface_energy!r}")
+        if isinstance(self.library, (list, tuple)):
+            self.library = merge_libraries(self.library)
         self._np = to_device_tables(self.library)
         self._knots, self._probs, self._min_e = class_tables(self.model, self.library.size_classes)
         self._new_surface = _new_surface_areas(self.library, self._np)

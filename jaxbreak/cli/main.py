@@ -232,12 +232,22 @@ def _run_shatter(args):
 def _add_chute(sub):
     from jaxbreak.scenes.chute import ChuteOptions as O
 
-    p = sub.add_parser("chute", help="belt conveyor discharging through a transfer chute onto a lower belt")
+    p = sub.add_parser("chute", help="belt conveyor discharging through a transfer chute onto a lower belt "
+                       "(continuous feed, outlet, wall impact statistics, optional breakage)")
     p.add_argument("--mass-flow", type=float, default=_default(O, "mass_flow"), help="feed [kg/s]")
-    p.add_argument("--duration", type=float, default=_default(O, "duration"), help="simulated time [s]")
-    p.add_argument("--shape", choices=["sphere", "uvsphere"], default=_default(O, "shape"), help="particle shape")
+    p.add_argument("--duration", type=float, default=_default(O, "duration"),
+                   help="simulated time [s] (default short: a few minutes on 2 cores; steady state needs ~2.5 s)")
+    p.add_argument("--breakage", action="store_true",
+                   help="polyhedral particles that break (one pattern library per parent size, the embedded "
+                        "illustrative mix model unless --model)")
+    p.add_argument("--levels", type=_positive_int, default=_default(O, "levels"),
+                   help="breakage levels (multiple breakage, with --breakage)")
+    p.add_argument("--model", default=None, metavar="FILE",
+                   help="breakage model JSON with a table per initial class (default: the illustrative mix model)")
+    p.add_argument("--shape", choices=["sphere", "uvsphere"], default=None,
+                   help="particle shape (default: sphere, uvsphere with --breakage)")
     p.add_argument("--resolution", type=_positive_int, default=_default(O, "resolution"),
-                   help="UV-sphere resolution (with --shape uvsphere)")
+                   help="UV-sphere resolution (with --shape uvsphere or --breakage)")
     p.add_argument("--stl", action="append", default=[],
                    help="the user's own chute mesh FILE (repeatable; none: the generated chute)")
     p.add_argument("--dt", type=float, default=_default(O, "dt"),
@@ -246,7 +256,7 @@ def _add_chute(sub):
     p.add_argument("--seed", type=int, default=_default(O, "seed"), help=_SEED_HELP)
     p.add_argument("--out", default="chute.h5", help="HDF5 result file (docs/results_format.md)")
     p.add_argument("--png", default="chute.png",
-                   help="snapshot coloured by particle mass, and the feed PSD chart beside it (NAME_psd.png)")
+                   help="snapshot coloured by particle mass, and the outlet PSD chart beside it (NAME_psd.png)")
     p.add_argument("--csv", default=None, metavar="FILE", help=_CSV_HELP)
     p.add_argument("--json", action="store_true", help=_JSON_HELP)
     p.add_argument("--vtk", default=None, metavar="DIR", help=_VTK_HELP)
@@ -259,12 +269,14 @@ def _run_chute(args):
     _x64(args)
     out = run_chute(ChuteOptions(mass_flow=args.mass_flow, duration=args.duration, shape=args.shape,
                                  resolution=args.resolution, walls_stl=tuple(args.stl), dt=args.dt,
-                                 dtype=args.dtype, seed=args.seed), output=args.out, png=args.png, vtk=args.vtk)
+                                 dtype=args.dtype, seed=args.seed, breakage=args.breakage, levels=args.levels,
+                                 model=args.model), output=args.out, png=args.png, vtk=args.vtk)
     out.pop("_result", None)
     out.update(output=args.out, png=args.png, vtk=args.vtk)
     from jaxbreak.cli.output import psd_png_beside, write_psd_outputs
 
-    out.update(write_psd_outputs(out, png=psd_png_beside(args.png), csv=args.csv, title="chute feed"))
+    out.update(write_psd_outputs(out, png=psd_png_beside(args.png), csv=args.csv,
+                                 title=f"chute {out['psd_of'].split(' ')[0]}"))
     return out
 
 

@@ -3,39 +3,61 @@
 belt 1.6 m below; sinter mix of 25, 40 and 50 mm particles with the PSD of Table 5.
 
 Geometry is generated as triangle meshes with trimesh (:func:`chute_geometry`) and can be
-replaced by the user's own STL files (``walls_stl``).  The feed is a train of particles
-laid on the upper belt upstream of the head pulley at the requested mass flow; the belt
-carries it into the chute, so no particle insertion is needed during the run.
+replaced by the user's own STL files (``walls_stl``).  A continuous feed
+(:class:`~jaxbreak.world.flow.FeedSpec`) inserts the mix at the requested mass flow into a
+box on the upper belt upstream of the head pulley, moving with the belt; an outlet box at
+the end of the lower belt removes what arrives there and counts it by shape (so the outlet
+PSD is exact); leaving the domain anywhere else is an error.  Wall-impact statistics are
+collected on every wall (:mod:`jaxbreak.step.impacts`).
+
+With ``breakage`` the particles are resolution-8 UV spheres, one pattern library per parent
+size (each in its own initial class), and the breakage model has one probability table per
+initial class: by default the embedded ILLUSTRATIVE model of the mix
+(:func:`jaxbreak.breakage.model.chute_mix_model`, made-up numbers), with the force law of
+the scene's Hooke stiffness; multiple breakage up to ``levels`` (default 2).
+
+The default duration is short (0.6 s: the first particles fall through the chute and hit
+the baffle and the lower belt) so that the default run finishes in a few minutes on two
+cores; steady state at the outlet needs about 2.5 s of simulated time.
 """
 from __future__ import annotations
 
 import dataclasses
 import math
+import time
 
+import jax.numpy as jnp
 import numpy as np
 
 from jaxbreak.core.files import check_outputs
+from jaxbreak.core.size_classes import size_class_bounds
 from jaxbreak.world import materials as mat
+from jaxbreak.world.flow import FeedSpec, ImpactSpec, OutletSpec
 from jaxbreak.io.plots import snapshot_png
 from jaxbreak.world.scene import Effects, Scene
 from jaxbreak.world.shapes import sphere, uv_sphere
+from jaxbreak.world.state import capacity_bucket
 from jaxbreak.runner import simulate
 from jaxbreak.world.walls import mesh_walls, rectangle
 
-__all__ = ["ChuteOptions", "chute_geometry", "chute_scene", "run_chute", "TABLE5_CHUTE"]
+__all__ = ["ChuteOptions", "chute_geometry", "chute_scene", "chute_breakage", "run_chute", "chute_record",
+           "chute_accounting", "TABLE5_CHUTE", "CHUTE_CLASSES"]
 
 #: Table 5, chute column: mass fractions of the 31.5-50 mm mix by size [mm] (16-25, 25-40, 40-50)
 #: represented by 25, 40 and 50 mm particles.
 TABLE5_CHUTE = {0.025: 0.182, 0.040: 0.703, 0.050: 0.115}
 
+#: size classes of the chute with breakage, coarse to fine [mm] (the parents are in the first three)
+CHUTE_CLASSES = ("40-50", "25-40", "16-25", "10-16", "6-10", "0-6")
+
 
 @dataclasses.dataclass(frozen=True)
 class ChuteOptions:
-    mass_flow: float = 10.0           # kg/s fed by the upper belt
-    duration: float = 1.0             # simulated time [s]
+    mass_flow: float = 10.0           # kg/s fed onto the upper belt
+    duration: float = 0.6             # simulated time [s] (short: a few minutes on 2 cores)
     belt_speed: float = 1.5           # m/s (both belts)
     drop_height: float = 1.6          # upper belt surface above the lower belt [m]
-    shape: str = "sphere"             # sphere | uvsphere
+    shape: str | None = None          # sphere | uvsphere (None: uvsphere with breakage, else sphere)
     resolution: int = 8
     stiffness: float = 1e6
     dt: float | None = None
@@ -44,14 +66,37 @@ class ChuteOptions:
     walls_stl: tuple = ()             # the user's own chute meshes (replace the generated ones)
     exact_polyhedra: bool = False
     chunk_steps: int = 2000
+    breakage: bool = False
+    levels: int = 2
+    delay: int = 75                   # breakage delay [steps]
+    model: str | None = None          # breakage model file (None: the embedded illustrative mix model)
+    size_classes: tuple = CHUTE_CLASSES
+    pattern_seed: int = 0
+    feed_region: tuple | None = None  # ((3,), (3,)) [m]; None: on the upper belt before the head pulley
+    outlet_box: tuple | None = None   # ((3,), (3,)) [m]; None: the end of the lower belt
+    capacity: int | None = None       # particle slots (None: grow on demand)
 
     def __post_init__(self):
         for name in ("mass_flow", "duration", "belt_speed", "drop_height", "stiffness"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
-        if self.shape not in ("sphere", "uvsphere"):
+        if self.shape not in (None, "sphere", "uvsphere"):
             raise ValueError(f"shape must be 'sphere' or 'uvsphere', got {self.shape!r}")
+        if self.breakage and self.shape == "sphere":
+            raise ValueError("shape must be 'uvsphere' with breakage (exact spheres cannot be tessellated)")
+        for name in ("levels", "delay", "resolution", "chunk_steps"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or int(v) != v or v < 1:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        from jaxbreak.core.validation import check_memory
+
+        check_memory(f"mass_flow x duration = {self.mass_flow * self.duration:g} kg of feed",
+                     self.mass_flow * self.duration / 0.01)   # at most one 25 mm particle per 12 g
+
+    @property
+    def polyhedra(self) -> bool:
+        return self.shape == "uvsphere" or (self.shape is None and self.breakage)
 
 
 def chute_geometry(drop_height=1.6, width=0.7, depth=0.6, baffle_angle_deg=35.0):
@@ -85,22 +130,94 @@ def chute_geometry(drop_height=1.6, width=0.7, depth=0.6, baffle_angle_deg=35.0)
     return meshes
 
 
+def _parent_class(diameter: float, classes) -> str:
+    """The size class holding a particle of ``diameter`` [m] (lower < d <= upper)."""
+    d = 1000 * diameter
+    for c in classes:
+        lo, up = size_class_bounds(c)
+        if lo < d <= up + 1e-9:
+            return c
+    raise ValueError(f"size_classes {list(classes)} have no class for the {d:g} mm particles of the mix")
+
+
+def chute_breakage(opts: ChuteOptions):
+    """(setup, model, force-law source, pattern-cache statuses) of the mix: one pattern
+    library per parent size (25, 40, 50 mm UV spheres, each in its own initial class),
+    merged, and a model with one table per initial class."""
+    from jaxbreak.breakage.cache import cached_library
+    from jaxbreak.breakage.model import chute_mix_model, load_model
+    from jaxbreak.breakage.setup import BreakageSetup
+    from jaxbreak.scenes.impact25 import scene_force_law
+
+    classes = tuple(opts.size_classes)
+    if opts.model is None:
+        inter = mat.CONVEYING_INTERACTIONS[("sinter", "steel")]
+        A, b = scene_force_law(opts.stiffness, inter.restitution)
+        model = dataclasses.replace(chute_mix_model(), force_law_A=A, force_law_b=b)
+        source = "analytic Hooke peak force for the scene's stiffness and sinter-steel restitution"
+    else:   # the model file first: a bad one fails before the libraries are built
+        model = load_model(opts.model)
+        source = f"model file {opts.model}"
+    libs, status = [], []
+    for d in sorted(TABLE5_CHUTE, reverse=True):      # coarse first: the merged library's first is the primary
+        parent = uv_sphere(d, opts.resolution, name=f"{int(round(d * 1000))}mm")
+        lib, info = cached_library(parent, density=mat.SINTER_CONVEYING.density, size_classes=list(classes),
+                                   initial_class=_parent_class(d, classes), levels=opts.levels,
+                                   seed=opts.pattern_seed)
+        libs.append(lib)
+        status.append(info.status)
+    setup = BreakageSetup(libs, model, delay=opts.delay)
+    return setup, model, source, status
+
+
+def _default_feed_region(opts):
+    h = opts.drop_height
+    return ((-0.45, -0.22, h + 0.002), (-0.08, 0.22, h + 0.1))
+
+
+def _default_outlet(opts):
+    return ((2.4, -1.0, -0.5), (3.5, 1.0, 1.0))
+
+
 def chute_scene(opts: ChuteOptions):
+    """(scene, extra summary entries) of the chute with its feed, outlet and impact statistics."""
     belt = mat.CONVEYOR_BELT
     sinter, steel = mat.SINTER_CONVEYING, mat.STEEL_CONVEYING
     materials = [sinter, steel, belt]
-    shapes = [(sphere(d, name=f"{int(d * 1000)}mm") if opts.shape == "sphere" else
-               uv_sphere(d, opts.resolution, name=f"{int(d * 1000)}mm")) for d in TABLE5_CHUTE]
-    walls = []
+    extra = {}
+    breakage = None
+    diameters = sorted(TABLE5_CHUTE, reverse=True)
+    if opts.breakage:
+        breakage, model, source, status = chute_breakage(opts)
+        from jaxbreak.breakage.library import initial_shapes
+
+        shapes = breakage.shapes
+        feed_ids = tuple(initial_shapes(breakage.library))
+        class_names = tuple(breakage.class_names)
+        extra = {"force_law": {"A": model.force_law_A, "b": model.force_law_b, "source": source},
+                 "pattern_cache": status, "model_provenance": model.provenance, "levels": opts.levels,
+                 "n_shapes": len(shapes)}
+    else:
+        class_names = tuple(_parent_class(d, opts.size_classes) for d in diameters)
+        make = (lambda d, **kw: uv_sphere(d, opts.resolution, **kw)) if opts.polyhedra else sphere
+        shapes = [make(d, name=f"{int(round(d * 1000))}mm", size_class=c) for d, c in zip(diameters, class_names)]
+        feed_ids = tuple(range(len(shapes)))
+    walls, groups = [], []
     if opts.walls_stl:
+        import os
+
         for path in opts.walls_stl:
-            walls += mesh_walls(path, material=1)
+            w = mesh_walls(path, material=1)
+            walls += w
+            groups += [os.path.splitext(os.path.basename(path))[0]] * len(w)
     else:
         for name, m in chute_geometry(opts.drop_height).items():
-            walls += mesh_walls(m, material=1, name=name)
+            w = mesh_walls(m, material=1, name=name)
+            walls += w
+            groups += [name] * len(w)
     h, v = opts.drop_height, opts.belt_speed
-    feed_length = v * opts.duration + 0.5
-    walls += [
+    feed_length = 0.7
+    belts = [
         rectangle([-feed_length / 2, 0, h], [0, 0, 1], [1, 0, 0], (feed_length / 2 + 0.01, 0.35), material=2,
                   velocity=[v, 0, 0], name="upper belt"),
         rectangle([1.0, 0, 0.0], [0, 0, 1], [1, 0, 0], (1.6, 0.6), material=2, velocity=[v, 0, 0], name="lower belt"),
@@ -108,68 +225,157 @@ def chute_scene(opts: ChuteOptions):
                   name="skirt y-"),
         rectangle([-feed_length / 2, 0.35, h + 0.15], [0, -1, 0], [1, 0, 0], (feed_length / 2, 0.15), material=1,
                   name="skirt y+"),
+        rectangle([-feed_length, 0, h + 0.15], [1, 0, 0], [0, 1, 0], (0.35, 0.15), material=1, name="tail plate"),
     ]
+    walls += belts
+    groups += [w.name for w in belts]
+    feed = FeedSpec(mass_flow=opts.mass_flow, region=opts.feed_region or _default_feed_region(opts),
+                    shape_ids=feed_ids, mass_fractions=tuple(TABLE5_CHUTE[d] for d in diameters),
+                    velocity=(v, 0.0, 0.0), material=0, seed=opts.seed)
+    outlet = OutletSpec(opts.outlet_box or _default_outlet(opts))
     kwargs = dict(shapes=shapes, materials=materials, interactions=mat.CONVEYING_INTERACTIONS, walls=walls,
-                  effects=Effects(gravity=True, walls=True, particle_contact=True, friction=True, rolling_friction=True),
+                  effects=Effects(gravity=True, walls=True, particle_contact=True, friction=True, rolling_friction=True,
+                                  breakage=opts.breakage, feed=True, outlet=True, impacts=True),
                   law="hooke", stiffness=opts.stiffness, dtype=opts.dtype, exact_polyhedra=opts.exact_polyhedra,
-                  domain=((-feed_length - 0.5, -1.0, -0.5), (3.5, 1.0, h + 1.5)))
+                  class_names=class_names, breakage=breakage, feed=feed, outlet=outlet, impacts=ImpactSpec(),
+                  domain=((-feed_length - 0.3, -1.0, -0.5), (3.5, 1.0, h + 1.5)))
     from jaxbreak.scenes.impact25 import auto_dt
 
-    return Scene(dt=auto_dt(kwargs, opts.dt), **kwargs)
+    scene = Scene(dt=auto_dt(kwargs, opts.dt), **kwargs)
+    # the group (source mesh or wall) of every wall, in the wall table's order (planes, then patches)
+    plane_groups = [g for g, w in zip(groups, walls) if w.kind == "plane"]
+    mesh_groups = [g for g, w in zip(groups, walls) if w.kind == "mesh"]
+    scene.wall_groups = plane_groups + mesh_groups
+    return scene, extra
 
 
-def feed_train(opts: ChuteOptions, shapes, rng):
-    """Particle centres, shape ids of the feed on the upper belt (upstream of x = 0)."""
-    diam = np.array(list(TABLE5_CHUTE))
-    frac = np.array(list(TABLE5_CHUTE.values()))
-    masses = np.array([s.mass(mat.SINTER_CONVEYING.density) for s in shapes])
-    total = opts.mass_flow * opts.duration
-    # number of particles per size so that the mass fractions follow Table 5
-    from jaxbreak.core.validation import check_memory
+def chute_record(state, n_contacts, params):
+    """Runner record of the chute: per step time, alive count, mass in the domain, fed
+    particles per class, mass that left through the outlet (float32 sums; the summary's
+    balance uses the exact integer counts), kinetic energy, breakage events."""
+    from jaxbreak.observables import kinetic_energy
 
-    check_memory(f"mass_flow x duration = {total:g} kg of feed", float(np.sum(np.maximum(1, total * frac / masses))))
-    counts = np.maximum(1, np.round(total * frac / masses)).astype(int)
-    ids = rng.permutation(np.repeat(np.arange(len(diam)), counts))
-    length = opts.belt_speed * opts.duration
-    lanes = 5
-    per_lane = math.ceil(len(ids) / lanes)
-    xs = -0.05 - np.arange(per_lane) * (length / per_lane)
-    pos, out_ids = [], []
-    for k, sid in enumerate(ids):
-        lane, slot = k % lanes, k // lanes
-        y = (lane - (lanes - 1) / 2) * 0.12
-        r = diam[sid] / 2
-        pos.append([xs[slot] + rng.uniform(-0.01, 0.01), y + rng.uniform(-0.01, 0.01), opts.drop_height + r + 0.002])
-        out_ids.append(sid)
-    return np.array(pos), np.array(out_ids)
+    m_shape = params.pairs.density[0] * params.shapes.volume
+    return {"time": state.time, "n_alive": jnp.sum(state.alive, dtype=jnp.int32),
+            "mass_in_domain": jnp.sum(jnp.where(state.alive, state.mass, 0)),
+            "fed_count": state.flow.fed_count, "mass_out": jnp.sum(state.flow.out_count.astype(m_shape.dtype) * m_shape),
+            "kinetic_energy": kinetic_energy(state), "breakage_events": state.breakage_events}
+
+
+def chute_accounting(scene, state) -> dict:
+    """Host, float64: mass fed, out and in the domain [kg], class masses that left and that
+    are in the domain (from the integer counts per shape and the alive particles)."""
+    rho = scene.materials[0].density
+    shapes = scene.all_shapes
+    m_shape = np.array([s.volume * rho for s in shapes])
+    classes = list(scene.class_names)
+    cls = np.array([classes.index(s.size_class) for s in shapes])
+    fed_ids = np.asarray(scene.feed.shape_ids)
+    fed = float(np.asarray(state.flow.fed_count, np.float64) @ m_shape[fed_ids])
+    out_count = np.asarray(state.flow.out_count, np.float64)
+    out_class = np.bincount(cls, weights=out_count * m_shape, minlength=len(classes))
+    alive = np.asarray(state.alive)
+    m = np.asarray(state.mass, np.float64)[alive]
+    in_class = np.bincount(cls[np.asarray(state.shape_id)[alive]], weights=m, minlength=len(classes))
+    fed_class = np.bincount(cls[fed_ids], weights=np.asarray(state.flow.fed_count, np.float64) * m_shape[fed_ids],
+                            minlength=len(classes))
+    return {"mass_fed_kg": fed, "mass_out_kg": float(out_class.sum()), "mass_in_domain_kg": float(m.sum()),
+            "class_mass_out_kg": dict(zip(classes, out_class.tolist())),
+            "class_mass_in_domain_kg": dict(zip(classes, in_class.tolist())),
+            "class_mass_fed_kg": dict(zip(classes, fed_class.tolist()))}
+
+
+def _fractions(d: dict) -> dict:
+    total = sum(d.values())
+    return {k: (v / total if total > 0 else 0.0) for k, v in d.items()}
+
+
+def wall_impact_summary(scene, state) -> dict:
+    """Per wall group (source mesh or wall name): n_impacts, the normal-energy histogram
+    with its bin edges [J] (first and last bin: below / above the edges), summed energy [J],
+    breakage events attributed to it, and the same per patch (wall) for meshes."""
+    imp = state.impacts
+    edges = [0.0] + list(scene.impacts.energy_edges) + [float("inf")]
+    names, groups = scene.wall_names, getattr(scene, "wall_groups", scene.wall_names)
+    n = np.asarray(imp.n_impacts)
+    hist = np.asarray(imp.histogram)
+    esum = np.asarray(imp.energy_sum, np.float64)
+    brk = np.asarray(imp.breakage)
+    out = {}
+    for w, (name, group) in enumerate(zip(names, groups)):
+        g = out.setdefault(group, {"n_impacts": 0, "normal_energy_J_histogram": {"edges_J": edges,
+                                                                                 "counts": [0] * hist.shape[1]},
+                                   "energy_sum_J": 0.0, "n_breakage_events": 0, "patches": {}})
+        g["n_impacts"] += int(n[w])
+        g["normal_energy_J_histogram"]["counts"] = [a + int(b) for a, b in
+                                                     zip(g["normal_energy_J_histogram"]["counts"], hist[w])]
+        g["energy_sum_J"] += float(esum[w])
+        g["n_breakage_events"] += int(brk[w])
+        if name != group:
+            g["patches"][name] = {"n_impacts": int(n[w]), "n_breakage_events": int(brk[w])}
+    out["none"] = {"n_breakage_events": int(brk[-1]), "note": "breakage of particles with no wall impact yet"}
+    return out
+
+
+def _initial_capacity(scene, opts) -> int:
+    """Slots for the particles expected in the domain at the end (fed mass over the mean
+    particle mass, times the expected fragments of a drop-height impact with breakage)."""
+    rho = scene.materials[0].density
+    m = np.array([scene.all_shapes[s].volume * rho for s in scene.feed.shape_ids])
+    w = np.array(scene.feed.mass_fractions)
+    n = opts.mass_flow * opts.duration * float(np.sum(w / m))
+    factor = 1.0
+    if opts.breakage:
+        factor = max(scene.breakage.expected_fragments(9.81 * opts.drop_height, shape=s) for s in scene.feed.shape_ids)
+    return capacity_bucket(math.ceil(1.25 * n * factor) + 8)
 
 
 def run_chute(opts: ChuteOptions, *, output: str | None = None, png: str | None = None, progress=None,
               vtk: str | None = None) -> dict:
     """Run the chute; ``output``: HDF5 result file, ``png``: snapshot, ``vtk``: folder for a
-    ParaView time series (:func:`jaxbreak.io.vtk.write_vtk`, a frame per chunk)."""
+    ParaView time series (:func:`jaxbreak.io.vtk.write_vtk`, a frame per chunk).
+
+    The summary holds the mass balance (``mass_fed_kg`` = ``mass_out_kg`` +
+    ``mass_in_domain_kg``), the outlet PSD (``psd_outlet``, class -> mass fraction), the
+    fines fraction at the outlet (the finest class), the breakage events and the wall
+    impact statistics (``wall_impacts``, see :func:`wall_impact_summary`)."""
     check_outputs({"output": output, "png": png})   # before any work
-    scene = chute_scene(opts)
-    rng = np.random.default_rng(opts.seed)
-    pos, sid = feed_train(opts, scene.shapes, rng)
-    state = scene.make_state(capacity=len(pos), position=pos, shape_id=sid, velocity=[opts.belt_speed, 0, 0],
-                             seed=opts.seed)
+    t0 = time.perf_counter()
+    scene, extra = chute_scene(opts)
+    patterns_s = time.perf_counter() - t0
+    state = scene.make_state(capacity=1, position=np.zeros((0, 3)), seed=opts.seed)
     n_steps = int(math.ceil(opts.duration / scene.dt))
+    initial = _initial_capacity(scene, opts)
     res = simulate(scene, state, n_steps, chunk_steps=opts.chunk_steps, sample_every=opts.chunk_steps,
-                   progress=progress)
+                   progress=progress, record=chute_record,
+                   capacity="auto" if opts.capacity is None else int(opts.capacity), initial_capacity=initial)
     final = res.state
-    p = np.asarray(final.position)
-    m = np.asarray(final.mass, np.float64)
-    on_lower = p[:, 2] < 0.3
-    summary = {"scene": "chute", "n_particles": int(len(pos)), "mass_kg": float(m.sum()),
-               "mass_flow_kg_s": opts.mass_flow, "duration_s": opts.duration, "dt_s": scene.dt, "steps": n_steps,
-               "shape": opts.shape, "dtype": opts.dtype,
-               "psd_feed_mass_fractions": {f"{int(d * 1000)} mm": float(m[sid == k].sum() / m.sum())
-                                           for k, d in enumerate(TABLE5_CHUTE)},
-               "psd_target_mass_fractions": {f"{int(d * 1000)} mm": f for d, f in TABLE5_CHUTE.items()},
-               "mass_on_lower_belt_kg": float(m[on_lower].sum()),
+    acc = chute_accounting(scene, final)
+    classes = list(scene.class_names)
+    psd_out = _fractions(acc["class_mass_out_kg"])
+    psd_in = _fractions(acc["class_mass_in_domain_kg"])
+    summary = {"scene": "chute", "mass_flow_kg_s": opts.mass_flow, "duration_s": opts.duration, "dt_s": scene.dt,
+               "steps": n_steps, "shape": "uvsphere" if opts.polyhedra else "sphere", "dtype": opts.dtype,
+               "breakage": opts.breakage, **extra,
+               "mass_fed_kg": acc["mass_fed_kg"], "mass_out_kg": acc["mass_out_kg"],
+               "mass_in_domain_kg": acc["mass_in_domain_kg"],
+               "mass_balance_relative_error": abs(acc["mass_fed_kg"] - acc["mass_out_kg"] - acc["mass_in_domain_kg"])
+               / max(acc["mass_fed_kg"], 1e-300),
+               "n_fed": int(final.flow.n_inserted), "n_fed_per_class": dict(zip(
+                   [classes[classes.index(scene.all_shapes[s].size_class)] for s in scene.feed.shape_ids],
+                   np.asarray(final.flow.fed_count).tolist())),
+               "n_feed_deferred_steps": int(final.flow.n_deferred),
+               "n_out": int(np.asarray(final.flow.out_count).sum()), "n_in_domain": int(np.asarray(final.alive).sum()),
+               "psd_fed": _fractions(acc["class_mass_fed_kg"]), "psd_outlet": psd_out, "psd_in_domain": psd_in,
+               "fines_class": classes[-1], "fines_outlet_mass_fraction": psd_out[classes[-1]],
+               "psd": psd_out if acc["mass_out_kg"] > 0 else psd_in,
+               "psd_of": "outlet" if acc["mass_out_kg"] > 0 else "in_domain (nothing reached the outlet yet)",
+               "psd_target_mass_fractions": dict(zip(class_names_of_feed(scene), scene.feed.mass_fractions)),
+               "n_breakage_events": int(final.breakage_events),
+               "wall_impacts": wall_impact_summary(scene, final),
                "kinetic_energy_final_J": float(res.records["kinetic_energy"][-1]),
-               "n_walls": len(scene.walls), "patterns_s": 0.0, "compile_s": res.timings["compile_s"],
+               "capacity": final.capacity, "initial_capacity": initial, "capacity_reallocations": res.reallocations,
+               "n_walls": len(scene.walls), "patterns_s": patterns_s, "compile_s": res.timings["compile_s"],
                "run_s": res.timings["run_s"]}
     if output is not None:
         from jaxbreak.io.results import write_result
@@ -182,3 +388,7 @@ def run_chute(opts: ChuteOptions, *, output: str | None = None, png: str | None 
         write_vtk_runs(vtk, res.frames, scene_geometry(scene), final=res.state)
     summary["_result"] = res
     return summary
+
+
+def class_names_of_feed(scene) -> list:
+    return [scene.all_shapes[s].size_class for s in scene.feed.shape_ids]
