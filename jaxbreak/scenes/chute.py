@@ -291,11 +291,13 @@ def _fractions(d: dict) -> dict:
 
 
 def wall_impact_summary(scene, state) -> dict:
-    """Per wall group (source mesh or wall name): n_impacts, the normal-energy histogram
-    with its bin edges [J] (first and last bin: below / above the edges), summed energy [J],
-    breakage events attributed to it, and the same per patch (wall) for meshes."""
+    """Per wall group (source mesh or wall name): ``n_impacts``, the normal-energy histogram
+    (``edges_J`` (NB + 1,), ``counts`` (NB,) and the impacts below the first / above the last
+    edge), the summed impact energy [J], the breakage events attributed to the group (the
+    wall of the particle's last impact), and per patch the same counts where a group has
+    several walls; ``"none"``: breakage events of particles with no wall impact yet."""
     imp = state.impacts
-    edges = [0.0] + list(scene.impacts.energy_edges) + [float("inf")]
+    edges = list(scene.impacts.energy_edges)
     names, groups = scene.wall_names, getattr(scene, "wall_groups", scene.wall_names)
     n = np.asarray(imp.n_impacts)
     hist = np.asarray(imp.histogram)
@@ -303,17 +305,21 @@ def wall_impact_summary(scene, state) -> dict:
     brk = np.asarray(imp.breakage)
     out = {}
     for w, (name, group) in enumerate(zip(names, groups)):
-        g = out.setdefault(group, {"n_impacts": 0, "normal_energy_J_histogram": {"edges_J": edges,
-                                                                                 "counts": [0] * hist.shape[1]},
-                                   "energy_sum_J": 0.0, "n_breakage_events": 0, "patches": {}})
+        g = out.setdefault(group, {"n_impacts": 0, "normal_energy_J_histogram": {
+            "edges_J": edges, "counts": [0] * (len(edges) - 1), "below_first_edge": 0, "above_last_edge": 0},
+            "energy_sum_J": 0.0, "n_breakage_events": 0, "patches": {}})
+        h = g["normal_energy_J_histogram"]
+        h["counts"] = [a + int(b) for a, b in zip(h["counts"], hist[w, 1:-1])]
+        h["below_first_edge"] += int(hist[w, 0])
+        h["above_last_edge"] += int(hist[w, -1])
         g["n_impacts"] += int(n[w])
-        g["normal_energy_J_histogram"]["counts"] = [a + int(b) for a, b in
-                                                     zip(g["normal_energy_J_histogram"]["counts"], hist[w])]
         g["energy_sum_J"] += float(esum[w])
         g["n_breakage_events"] += int(brk[w])
-        if name != group:
-            g["patches"][name] = {"n_impacts": int(n[w]), "n_breakage_events": int(brk[w])}
-    out["none"] = {"n_breakage_events": int(brk[-1]), "note": "breakage of particles with no wall impact yet"}
+        g["patches"][name] = {"n_impacts": int(n[w]), "n_breakage_events": int(brk[w])}
+    for g in out.values():
+        if len(g["patches"]) == 1:
+            g.pop("patches")
+    out["none"] = {"n_breakage_events": int(brk[-1])}
     return out
 
 
@@ -346,9 +352,12 @@ def run_chute(opts: ChuteOptions, *, output: str | None = None, png: str | None 
     state = scene.make_state(capacity=1, position=np.zeros((0, 3)), seed=opts.seed)
     n_steps = int(math.ceil(opts.duration / scene.dt))
     initial = _initial_capacity(scene, opts)
+    # the scene starts empty: first list sizes for the particles expected, not for none (each
+    # overflow would grow a list, re-run the chunk and compile a new step)
     res = simulate(scene, state, n_steps, chunk_steps=opts.chunk_steps, sample_every=opts.chunk_steps,
                    progress=progress, record=chute_record,
-                   capacity="auto" if opts.capacity is None else int(opts.capacity), initial_capacity=initial)
+                   capacity="auto" if opts.capacity is None else int(opts.capacity), initial_capacity=initial,
+                   max_neighbors=16, active_capacity=max(64, initial // 2), wall_capacity=max(64, initial // 2))
     final = res.state
     acc = chute_accounting(scene, final)
     classes = list(scene.class_names)

@@ -91,3 +91,29 @@ def test_mass_balance_with_breakage(setup):
     assert out_count[np.setdiff1d(np.arange(len(shapes)), parents)].sum() > 0    # fragments left too
     assert out["0-16"] + acc["class_mass_in_domain_kg"]["0-16"] > 0          # fines made by breakage
     assert sum(np.asarray(state.impacts.breakage)) == int(state.breakage_events)
+
+
+@pytest.mark.slow
+def test_chute_command_json_summary(tmp_path):
+    """The command end to end (a few milliseconds of the chute with breakage): the summary
+    keys of the issue, the mass balance, the result file and the pictures."""
+    import json
+    import subprocess
+    import sys
+
+    res = subprocess.run([sys.executable, "-m", "jaxbreak", "chute", "--breakage", "--duration", "0.003",
+                          "--mass-flow", "30", "--out", "run.h5", "--png", "run.png", "--json"],
+                         capture_output=True, text=True, timeout=900, cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout)
+    for key in ("mass_fed_kg", "mass_out_kg", "mass_in_domain_kg", "psd_outlet", "fines_outlet_mass_fraction",
+                "n_breakage_events", "wall_impacts"):
+        assert key in out, key
+    assert out["mass_fed_kg"] > 0 and out["levels"] == 2
+    assert abs(out["mass_fed_kg"] - out["mass_out_kg"] - out["mass_in_domain_kg"]) <= 1e-6 * out["mass_fed_kg"]
+    assert list(out["psd_outlet"]) == ["40-50", "25-40", "16-25", "10-16", "6-10", "0-6"]
+    wall = out["wall_impacts"]["baffle"]
+    assert {"n_impacts", "normal_energy_J_histogram", "n_breakage_events"} <= set(wall)
+    hist = wall["normal_energy_J_histogram"]
+    assert len(hist["edges_J"]) == len(hist["counts"]) + 1
+    assert (tmp_path / "run.h5").is_file() and (tmp_path / "run.png").is_file()
