@@ -235,8 +235,9 @@ def _add_chute(sub):
     p = sub.add_parser("chute", help="belt conveyor discharging through a transfer chute onto a lower belt "
                        "(continuous feed, outlet, wall impact statistics, optional breakage)")
     p.add_argument("--mass-flow", type=float, default=_default(O, "mass_flow"), help="feed [kg/s]")
-    p.add_argument("--duration", type=float, default=_default(O, "duration"),
-                   help="simulated time [s] (default short: a few minutes on 2 cores; steady state needs ~2.5 s)")
+    p.add_argument("--duration", type=float, default=None,
+                   help="simulated time [s] (default short, minutes on 2 cores: 0.6 s, 0.02 s with --breakage; "
+                        "the outlet reaches steady state after ~2.5 s)")
     p.add_argument("--breakage", action="store_true",
                    help="polyhedral particles that break (one pattern library per parent size, the embedded "
                         "illustrative mix model unless --model)")

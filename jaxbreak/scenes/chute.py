@@ -16,9 +16,12 @@ initial class: by default the embedded ILLUSTRATIVE model of the mix
 (:func:`jaxbreak.breakage.model.chute_mix_model`, made-up numbers), with the force law of
 the scene's Hooke stiffness; multiple breakage up to ``levels`` (default 2).
 
-The default duration is short (0.6 s: the first particles fall through the chute and hit
-the baffle and the lower belt) so that the default run finishes in a few minutes on two
-cores; steady state at the outlet needs about 2.5 s of simulated time.
+Default durations are short so that a default run finishes in minutes on two cores:
+0.6 s without breakage (the first particles fall through the chute and hit the baffle),
+only 0.02 s with breakage (a smoke run: the particles are still on the upper belt; a
+polyhedral step costs tens of times a sphere step today, mostly the mesh patches tested
+densely against every slot).  Steady state at the outlet needs about 2.5 s of simulated
+time (``--duration``).
 """
 from __future__ import annotations
 
@@ -47,6 +50,9 @@ __all__ = ["ChuteOptions", "chute_geometry", "chute_scene", "chute_breakage", "r
 #: represented by 25, 40 and 50 mm particles.
 TABLE5_CHUTE = {0.025: 0.182, 0.040: 0.703, 0.050: 0.115}
 
+#: default simulated time [s] without / with breakage (short: minutes on two cores)
+DEFAULT_DURATION, DEFAULT_DURATION_BREAKAGE = 0.6, 0.02
+
 #: size classes of the chute with breakage, coarse to fine [mm] (the parents are in the first three)
 CHUTE_CLASSES = ("40-50", "25-40", "16-25", "10-16", "6-10", "0-6")
 
@@ -54,7 +60,7 @@ CHUTE_CLASSES = ("40-50", "25-40", "16-25", "10-16", "6-10", "0-6")
 @dataclasses.dataclass(frozen=True)
 class ChuteOptions:
     mass_flow: float = 10.0           # kg/s fed onto the upper belt
-    duration: float = 0.6             # simulated time [s] (short: a few minutes on 2 cores)
+    duration: float | None = None     # simulated time [s]; None: 0.6 s, 0.02 s with breakage (short defaults)
     belt_speed: float = 1.5           # m/s (both belts)
     drop_height: float = 1.6          # upper belt surface above the lower belt [m]
     shape: str | None = None          # sphere | uvsphere (None: uvsphere with breakage, else sphere)
@@ -77,6 +83,8 @@ class ChuteOptions:
     capacity: int | None = None       # particle slots (None: grow on demand)
 
     def __post_init__(self):
+        if self.duration is None:
+            object.__setattr__(self, "duration", DEFAULT_DURATION_BREAKAGE if self.breakage else DEFAULT_DURATION)
         for name in ("mass_flow", "duration", "belt_speed", "drop_height", "stiffness"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):

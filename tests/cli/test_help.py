@@ -63,7 +63,10 @@ def test_command_line_defaults_are_the_options_dataclasses_defaults():
     assert (drop.velocity, drop.restitution, drop.friction) == (DropOptions().velocity, DropOptions().restitution,
                                                                DropOptions().friction)
     chute = parser.parse_args(["chute"])
-    assert (chute.mass_flow, chute.duration) == (ChuteOptions().mass_flow, ChuteOptions().duration)
+    assert chute.mass_flow == ChuteOptions().mass_flow
+    # the duration's default depends on --breakage: the CLI passes None, the options resolve it
+    assert chute.duration is None and ChuteOptions(duration=chute.duration).duration == ChuteOptions().duration
+    assert ChuteOptions(breakage=True).duration < ChuteOptions().duration
 
 
 def test_version_prints_the_package_version(capsys):
