@@ -12,12 +12,21 @@ from jaxbreak.physics.planes import plane_contacts, plane_entries, plane_reach
 from jaxbreak.physics.response import Body, accumulate, respond
 from jaxbreak.step import contacts as rec
 from jaxbreak.step.forces import Forces
+from jaxbreak.step.impacts import impact_update
 
 __all__ = ["wall_stage", "plane_stage", "mesh_stage", "sphere_contact_point"]
 
 
+def approach_speed(normal, point, position, velocity, angular_velocity, wall_velocity):
+    """Speed [m/s] at which the particle's contact point approaches the wall along its
+    normal (``normal`` points from the wall to the particle; > 0: approaching)."""
+    v_rel = velocity + jnp.cross(angular_velocity, point - position) - wall_velocity
+    return -quat.dot3(v_rel, normal)
+
+
 def _plane_entries_response(cfg, params, state, geo, part, plane, flat, vertices, n_vertices):
-    """Contacts and response of the particle-plane entries ``part``/``plane``/``flat``."""
+    """Contacts and response of the particle-plane entries ``part``/``plane``/``flat``:
+    ``(response, approach speed)``."""
     walls = params.walls
     C, P = state.capacity, cfg.n_planes
     take = lambda x: pad_row(x)[part]
@@ -29,10 +38,16 @@ def _plane_entries_response(cfg, params, state, geo, part, plane, flat, vertices
     point = sphere_contact_point(point, pos, radius, is_sphere, depth, normal, params.pairs.overlap_share[mat_w, mat_p])
     depth = jnp.where(take(state.alive), depth, -1)
     spring = pad_row(state.wall_spring[:, :P].reshape(C * P, 3))[flat]
-    return respond(cfg.law, params.pairs, mat_w, mat_p, depth, normal, point,
-                   Body(None, walls.plane_velocity[plane], None),
-                   Body(pos, take(state.velocity), take(state.angular_velocity)),
-                   take(state.mass), radius, spring, cfg.dt)
+    vel, omega = take(state.velocity), take(state.angular_velocity)
+    r = respond(cfg.law, params.pairs, mat_w, mat_p, depth, normal, point,
+                Body(None, walls.plane_velocity[plane], None), Body(pos, vel, omega),
+                take(state.mass), radius, spring, cfg.dt)
+    return r, approach_speed(normal, point, pos, vel, omega, walls.plane_velocity[plane])
+
+
+def _dense(flat, values, C, P, fill):
+    """(C, P) array of per-entry ``values`` at flat entries ``i P + p`` (others ``fill``)."""
+    return jnp.full((C * P,), fill, values.dtype).at[flat].set(values, mode="drop").reshape(C, P)
 
 
 def sphere_contact_point(point, centre, radius, is_sphere, depth, normal, share):
@@ -57,6 +72,8 @@ def bucketed_plane_stage(cfg, params, state, geo, select=None):
     bucket = shapes.vertex_bucket[state.shape_id]
     totals = seen = None
     springs = jnp.zeros((C * P, 3), state.dtype)
+    touch = jnp.zeros((C, P), bool)
+    speed = jnp.zeros((C, P), state.dtype)
     for b, capacity in enumerate(cfg.wall_capacity):
         flat, count = compact_mask(reach & (bucket == b)[:, None], capacity)
         errors = errors | jnp.where(count > capacity, ErrorCode.WALL_OVERFLOW, 0).astype(jnp.int32)
@@ -64,13 +81,15 @@ def bucketed_plane_stage(cfg, params, state, geo, select=None):
         sid = pad_row(state.shape_id)[part]
         rot = quat.to_matrix(pad_row(state.orientation)[part])
         verts = pad_row(state.position)[part][:, None, :] + quat.matvec(rot[:, None], shapes.bucket_vertices[b][sid])
-        r = _plane_entries_response(cfg, params, state, geo, part, plane, flat, verts, shapes.n_vertices[sid])
+        r, vn = _plane_entries_response(cfg, params, state, geo, part, plane, flat, verts, shapes.n_vertices[sid])
         out = accumulate(part, r.force, r.torque_b, r.normal_force, r.touching, C)
         totals = out if totals is None else tuple(a + x for a, x in zip(totals, out))
         springs = springs.at[flat].set(r.spring, mode="drop")      # buckets are disjoint
         if select is not None:
             seen = rec.wall_contacts(select, part, plane, r, C, cfg.n_walls, seen)
-    return totals, springs.reshape(C, P, 3), errors, seen
+        touch = touch | _dense(flat, r.touching, C, P, False)
+        speed = speed + _dense(flat, vn, C, P, 0)
+    return totals, springs.reshape(C, P, 3), errors, seen, (touch, speed)
 
 
 def plane_stage(cfg, params, state, geo, wall_list=None, select=None):
@@ -78,9 +97,10 @@ def plane_stage(cfg, params, state, geo, wall_list=None, select=None):
     :func:`jaxbreak.broadphase.contact_lists.broad_phase`), else on the entries whose
     bounding sphere reaches a plane now (``cfg.wall_capacity``), else on all C x P.
 
-    Returns ``((force, torque, cf, n_contacts), springs (C, P, 3), errors, contacts)``:
-    ``contacts`` the (S, W, ...) wall contacts of the particles of ``select``
-    (:class:`~jaxbreak.step.contacts.ContactSelection`), None without it.
+    Returns ``((force, torque, cf, n_contacts), springs (C, P, 3), errors, contacts,
+    (touching (C, P) bool, approach speed (C, P) [m/s]))``: ``contacts`` the (S, W, ...) wall
+    contacts of the particles of ``select`` (:class:`~jaxbreak.step.contacts.ContactSelection`),
+    None without it; the last pair feeds the impact statistics (unused, the compiler removes it).
     """
     if cfg.vertex_buckets is not None and wall_list is None:
         return bucketed_plane_stage(cfg, params, state, geo, select)
@@ -98,19 +118,20 @@ def plane_stage(cfg, params, state, geo, wall_list=None, select=None):
     if geo.vertices is not None:
         verts = pad_row(geo.vertices)[part]
         n_verts = params.shapes.n_vertices[pad_row(state.shape_id)[part]]
-    r = _plane_entries_response(cfg, params, state, geo, part, plane, flat, verts, n_verts)
+    r, vn = _plane_entries_response(cfg, params, state, geo, part, plane, flat, verts, n_verts)
     out = accumulate(part, r.force, r.torque_b, r.normal_force, r.touching, C)
     # entries not evaluated cannot touch: their springs are dropped (zero)
     springs = jnp.zeros((C * P, 3), r.spring.dtype).at[flat].set(r.spring, mode="drop").reshape(C, P, 3)
     seen = None if select is None else rec.wall_contacts(select, part, plane, r, C, cfg.n_walls)
-    return out, springs, errors, seen
+    return out, springs, errors, seen, (_dense(flat, r.touching, C, P, False), _dense(flat, vn, C, P, 0))
 
 
 def mesh_stage(cfg, params, state, geo, select=None, seen=None):
     """Triangle-mesh patches (dense over C x Q; at most a few candidate triangles each).
 
-    Returns ``((force, torque, cf, n_contacts), springs (C, Q, 3), errors, contacts)``
-    (``contacts``: ``seen`` with the patches' columns P.. filled, see :func:`plane_stage`).
+    Returns ``((force, torque, cf, n_contacts), springs (C, Q, 3), errors, contacts,
+    (touching (C, Q), approach speed (C, Q) [m/s]))`` (``contacts``: ``seen`` with the
+    patches' columns P.. filled, see :func:`plane_stage`).
     """
     walls, P = params.walls, cfg.n_planes
     depth, normal, point, mesh_overflow = mesh_contacts(
@@ -134,25 +155,34 @@ def mesh_stage(cfg, params, state, geo, select=None, seen=None):
         part = jnp.repeat(jnp.arange(C, dtype=jnp.int32), Q)
         wall = jnp.tile(P + jnp.arange(Q, dtype=jnp.int32), C)
         seen = rec.wall_contacts(select, part, wall, rec.flat_response(r), C, cfg.n_walls, seen)
-    return out, r.spring, errors, seen
+    vn = approach_speed(normal, point, state.position[:, None, :], state.velocity[:, None, :],
+                        state.angular_velocity[:, None, :], walls.patch_velocity[None])
+    return out, r.spring, errors, seen, (r.touching, vn)
 
 
 def wall_stage(cfg, params, state, geo, pairs, forces: Forces, select=None):
     """Forces from every wall kind the scene has: returns ``(forces, state, pairs)`` with
-    the wall springs and error bits updated in ``state``; with ``select`` (a static
-    :class:`~jaxbreak.step.contacts.ContactSelection`) ``forces.contacts["wall"]`` holds
-    the selected particles' wall contacts (S, W, ...)."""
-    springs = []
+    the wall springs, error bits (and impact statistics) updated in ``state``; with ``select``
+    (a static :class:`~jaxbreak.step.contacts.ContactSelection`) ``forces.contacts["wall"]``
+    holds the selected particles' wall contacts (S, W, ...)."""
+    springs, contacts = [], []
     seen = None
     if cfg.n_planes:
         wall_list = pairs.wall_slots if pairs is not None else None
-        out, s, errors, seen = plane_stage(cfg, params, state, geo, wall_list, select)
+        out, s, errors, seen, c = plane_stage(cfg, params, state, geo, wall_list, select)
         forces, state = forces.add(*out), state.replace(errors=errors)
         springs.append(s)
+        contacts.append(c)
     if cfg.n_patches:
-        out, s, errors, seen = mesh_stage(cfg, params, state, geo, select, seen)
+        out, s, errors, seen, c = mesh_stage(cfg, params, state, geo, select, seen)
         forces, state = forces.add(*out), state.replace(errors=errors)
         springs.append(s)
+        contacts.append(c)
     if select is not None:
         forces = forces.with_contacts("wall", seen)
-    return forces, state.replace(wall_spring=jnp.concatenate(springs, 1)), pairs
+    state = state.replace(wall_spring=jnp.concatenate(springs, 1))
+    if cfg.impact_edges is not None:
+        touching = jnp.concatenate([c[0] for c in contacts], 1)
+        speed = jnp.concatenate([c[1] for c in contacts], 1)
+        state = impact_update(cfg, state, touching, speed)
+    return forces, state, pairs
