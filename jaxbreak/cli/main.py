@@ -204,7 +204,8 @@ def _add_shatter(sub):
                    help="fixed number of particle slots (default: grown on demand from the expected fragments)")
     p.add_argument("--out", default="shatter.h5", help="HDF5 result file (docs/results_format.md)")
     p.add_argument("--png", default="shatter.png",
-                   help="snapshot coloured by particle mass, and the PSD bar chart beside it (NAME_psd.png)")
+                   help="3-D snapshot (particles as their polyhedra coloured by size class, plate and walls), "
+                        "and the PSD bar chart beside it (NAME_psd.png)")
     p.add_argument("--csv", default=None, metavar="FILE", help=_CSV_HELP)
     p.add_argument("--json", action="store_true", help=_JSON_HELP)
     p.add_argument("--vtk", default=None, metavar="DIR", help=_VTK_HELP)
@@ -246,7 +247,8 @@ def _add_chute(sub):
     p.add_argument("--seed", type=int, default=_default(O, "seed"), help=_SEED_HELP)
     p.add_argument("--out", default="chute.h5", help="HDF5 result file (docs/results_format.md)")
     p.add_argument("--png", default="chute.png",
-                   help="snapshot coloured by particle mass, and the feed PSD chart beside it (NAME_psd.png)")
+                   help="3-D snapshot (particles as their polyhedra coloured by size, chute walls and belts), "
+                        "and the feed PSD chart beside it (NAME_psd.png)")
     p.add_argument("--csv", default=None, metavar="FILE", help=_CSV_HELP)
     p.add_argument("--json", action="store_true", help=_JSON_HELP)
     p.add_argument("--vtk", default=None, metavar="DIR", help=_VTK_HELP)

@@ -9,7 +9,7 @@ from jaxbreak.breakage.library import PatternLibrary
 from jaxbreak.core.files import atomic_path
 from jaxbreak.core.validation import finite_number as _finite
 
-__all__ = ["snapshot_png", "plot_library"]
+__all__ = ["snapshot_png", "snapshot3d_png", "snapshot3d_polygons", "plot_library"]
 
 
 def snapshot_png(path: str, position, mass, alive, *, radius=None, title: str = "", mass_max=None,
@@ -34,6 +34,156 @@ def snapshot_png(path: str, position, mass, alive, *, radius=None, title: str = 
     with atomic_path(path, ".png") as tmp:
         fig.savefig(tmp, format="png")
     plt.close(fig)
+
+
+def _sphere_mesh(radius: float, n_lon: int = 10, n_lat: int = 6):
+    """A coarse UV sphere (drawing only): vertices (V, 3) [m], outward triangles (T, 3)."""
+    lat = np.linspace(0.0, np.pi, n_lat + 1)[1:-1]
+    lon = np.linspace(0.0, 2 * np.pi, n_lon, endpoint=False)
+    ring = np.stack([np.sin(lat)[:, None] * np.cos(lon), np.sin(lat)[:, None] * np.sin(lon),
+                     np.cos(lat)[:, None] * np.ones_like(lon)], -1).reshape(-1, 3)
+    verts = radius * np.concatenate([[[0, 0, 1.0]], ring, [[0, 0, -1.0]]])
+    faces = []
+    last = len(verts) - 1
+    for j in range(n_lon):
+        faces.append([0, 1 + j, 1 + (j + 1) % n_lon])
+        b = 1 + (n_lat - 2) * n_lon
+        faces.append([last, b + (j + 1) % n_lon, b + j])
+    for i in range(n_lat - 2):
+        for j in range(n_lon):
+            a, b = 1 + i * n_lon + j, 1 + i * n_lon + (j + 1) % n_lon
+            faces += [[a, a + n_lon, b], [b, a + n_lon, b + n_lon]]
+    return verts, np.asarray(faces, np.int64)
+
+
+def snapshot3d_polygons(geometry, position, orientation, shape_id, alive, *, box=None):
+    """What :func:`snapshot3d_png` draws, as data: every live particle as its polyhedron
+    (spheres as a coarse 100-triangle mesh on their radius) at its pose, and the walls.
+
+    Args:
+      geometry: :class:`~jaxbreak.io.geometry.SceneGeometry` of the scene.
+      position (C, 3) [m], orientation (C, 4) unit quaternions, shape_id (C,), alive (C,).
+      box: (2, 3) [m] region for clipping unbounded planes; default: the live particles'
+        bounding box grown by its largest side / 4 (at least 0.05 m), with every bounded
+        wall (rectangle, mesh) inside the region drawn whole.
+    Returns dict: ``triangles`` (T, 3, 3) [m] of the particles, ``owner`` (T,) particle slot,
+    ``group`` (T,) colour group (size-class index, or shape id where the shapes have no
+    class), ``labels`` (names of the groups), ``walls`` (W, 3, 3) [m] wall triangles,
+    ``wall_owner`` (W,) wall index, ``box`` (2, 3) the drawn region (walls that miss it left out).
+    """
+    from jaxbreak.io.geometry import pose_vertices, wall_surfaces
+
+    pos = np.asarray(position, np.float64).reshape(-1, 3)
+    quat = np.asarray(orientation, np.float64).reshape(-1, 4)
+    sid = np.asarray(shape_id).reshape(-1).astype(int)
+    live = np.flatnonzero(np.asarray(alive).reshape(-1))
+    classes = geometry.size_class_ids()
+    by_class = bool(len(classes)) and bool(np.all(classes[np.unique(sid[live])] >= 0)) if len(live) else False
+    labels = list(geometry.class_names) if by_class else [s.name for s in geometry.shapes]
+    meshes = {}
+    tris, owner, group = [], [], []
+    for i in live:
+        k = sid[i]
+        if k not in meshes:
+            s = geometry.shapes[k]
+            meshes[k] = _sphere_mesh(s.radius) if s.is_sphere or not len(s.vertices) else (s.vertices, s.faces)
+        verts, faces = meshes[k]
+        t = pose_vertices(verts, pos[i], quat[i])[faces]
+        tris.append(t)
+        owner.append(np.full(len(t), i))
+        group.append(np.full(len(t), classes[k] if by_class else k))
+    tris = np.concatenate(tris) if tris else np.zeros((0, 3, 3))
+    owner = np.concatenate(owner) if owner else np.zeros(0, int)
+    group = np.concatenate(group) if group else np.zeros(0, int)
+    if box is None:
+        if len(tris):
+            lo, hi = tris.reshape(-1, 3).min(0), tris.reshape(-1, 3).max(0)
+        else:
+            lo, hi = -np.full(3, 0.5), np.full(3, 0.5)
+        pad = max(float(np.max(hi - lo)) / 4, 0.05)
+        lo, hi = lo - pad, hi + pad
+        for w in geometry.walls:     # bounded walls near the particles are drawn whole
+            if w.kind == "mesh":
+                pts = np.asarray(w.triangles).reshape(-1, 3)
+            elif np.all(np.isfinite(w.half_extents)):
+                hu, hv = w.half_extents
+                pts = np.array([w.point + a * hu * w.u_axis + b * hv * w.v_axis for a in (-1, 1) for b in (-1, 1)])
+            else:
+                continue
+            lo, hi = np.minimum(lo, pts.min(0)), np.maximum(hi, pts.max(0))
+        if geometry.domain is not None:
+            lo, hi = np.maximum(lo, geometry.domain[0]), np.minimum(hi, geometry.domain[1])
+        box = np.stack([lo, hi])
+    box = np.asarray(box, np.float64).reshape(2, 3)
+    points, wtri, wown = wall_surfaces(geometry.walls, box)
+    walls = points[wtri] if len(wtri) else np.zeros((0, 3, 3))
+    # walls that miss the region (a side wall beyond it) are not drawn
+    tol = 1e-9 * max(float(np.max(box[1] - box[0])), 1.0)
+    near = np.all((walls >= box[0] - tol) & (walls <= box[1] + tol), axis=-1).any(-1)
+    return {"triangles": tris, "owner": owner, "group": group, "labels": labels,
+            "walls": walls[near], "wall_owner": wown[near], "box": box}
+
+
+def snapshot3d_png(path: str, geometry, position, orientation, shape_id, alive, *, title: str = "",
+                   box=None, elev: float = 25.0, azim: float = -60.0, dpi: int = 110,
+                   size: float = 6.5) -> str:
+    """A 3-D snapshot (matplotlib mplot3d): every live particle drawn as its polyhedron,
+    coloured by size class (legend), shaded by a fixed light, with the plate and walls as
+    translucent grey surfaces (unbounded planes clipped to ``box``, see
+    :func:`snapshot3d_polygons`).  Back faces are culled; particles and walls are one
+    collection, so matplotlib depth-sorts them together.  Written atomically; returns the path.
+
+    Args: as :func:`snapshot3d_polygons`; ``elev``, ``azim`` the view [degrees]; ``size``
+    the figure side [inch].
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Patch
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    d = snapshot3d_polygons(geometry, position, orientation, shape_id, alive, box=box)
+    e, a = np.radians(elev), np.radians(azim)
+    eye = np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
+    light = np.array([0.4, -0.5, 0.77])
+    light /= np.linalg.norm(light)
+    cmap = plt.get_cmap("tab10")
+    tri = d["triangles"]
+    polys, colours = [], []
+    if len(tri):
+        normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
+        front = normal @ eye > 0.0
+        shade = 0.45 + 0.55 * np.clip(normal[front] @ light, 0.0, 1.0)
+        base = np.array([cmap(int(g) % 10)[:3] for g in range(len(d["labels"]))])[d["group"][front]]
+        polys.extend(tri[front])
+        colours.extend(np.concatenate([np.clip(base * shade[:, None], 0, 1), np.ones((len(base), 1))], 1))
+    walls = d["walls"]
+    if len(walls):
+        polys.extend(walls)
+        colours.extend([(0.55, 0.57, 0.6, 0.18)] * len(walls))
+    fig = plt.figure(figsize=(size, size))
+    ax = fig.add_subplot(1, 1, 1, projection="3d")
+    if polys:
+        edges = [c if c[3] == 1 else (0.3, 0.3, 0.35, 0.35) for c in colours]
+        ax.add_collection3d(Poly3DCollection(polys, facecolors=colours, edgecolors=edges, linewidths=0.2))
+    lo, hi = d["box"]
+    ax.set_xlim(lo[0], hi[0]), ax.set_ylim(lo[1], hi[1]), ax.set_zlim(lo[2], hi[2])
+    ax.set_box_aspect(tuple(np.maximum(hi - lo, 1e-9)))
+    ax.view_init(elev=elev, azim=azim)
+    ax.set_xlabel("x [m]"), ax.set_ylabel("y [m]"), ax.set_zlabel("z [m]")
+    used = sorted(set(d["group"].tolist()))
+    if used:
+        ax.legend(handles=[Patch(color=cmap(g % 10), label=str(d["labels"][g])) for g in used],
+                  title="size class" if geometry.class_names else "shape", loc="upper left", fontsize=8)
+    ax.set_title(title)
+    try:
+        with atomic_path(path, ".png") as tmp:
+            fig.savefig(tmp, format="png", dpi=dpi)
+    finally:
+        plt.close(fig)
+    return os.fspath(path)
 
 
 def plot_library(library: PatternLibrary, path, *, shape=0, explode: float | None = None,

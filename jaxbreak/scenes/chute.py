@@ -16,7 +16,7 @@ import numpy as np
 
 from jaxbreak.core.files import check_outputs
 from jaxbreak.world import materials as mat
-from jaxbreak.io.plots import snapshot_png
+from jaxbreak.io.plots import snapshot3d_png
 from jaxbreak.world.scene import Effects, Scene
 from jaxbreak.world.shapes import sphere, uv_sphere
 from jaxbreak.runner import simulate
@@ -174,8 +174,10 @@ def run_chute(opts: ChuteOptions, *, output: str | None = None, png: str | None 
     if output is not None:
         from jaxbreak.io.results import write_result
         write_result(output, res, summary=summary, scene=scene)
-    if png is not None:
-        snapshot_png(png, final.position, final.mass, final.alive, title=f"chute t = {float(final.time):.2f} s")
+    if png is not None:   # 3-D: particles as their polyhedra by size class, with the plate and walls
+        from jaxbreak.io.geometry import scene_geometry
+        snapshot3d_png(png, scene_geometry(scene), final.position, final.orientation, final.shape_id, final.alive,
+                       title=f"chute t = {float(final.time):.2f} s")
     if vtk is not None:
         from jaxbreak.io.geometry import scene_geometry
         from jaxbreak.io.vtk import write_vtk_runs

@@ -19,7 +19,7 @@ import numpy as np
 
 from jaxbreak.core.files import check_outputs
 from jaxbreak.world import materials as mat
-from jaxbreak.io.plots import snapshot_png
+from jaxbreak.io.plots import snapshot3d_png
 from jaxbreak.world.scene import Effects, Scene
 from jaxbreak.observables import psd_fractions, psd_record
 from jaxbreak.world.shapes import uv_sphere
@@ -170,9 +170,10 @@ def run_shatter(opts: ShatterOptions, *, output: str | None = None, png: str | N
     if output is not None:
         from jaxbreak.io.results import write_result
         write_result(output, res, summary=summary, scene=scene)
-    if png is not None:
-        snapshot_png(png, final.position, final.mass, final.alive, title=f"shatter t = {float(final.time):.3f} s",
-                     mass_max=opts.density * scene.shapes[0].volume)
+    if png is not None:   # 3-D: particles as their polyhedra by size class, with the plate and walls
+        from jaxbreak.io.geometry import scene_geometry
+        snapshot3d_png(png, scene_geometry(scene), final.position, final.orientation, final.shape_id, final.alive,
+                       title=f"shatter t = {float(final.time):.3f} s")
     if vtk is not None:
         from jaxbreak.io.geometry import scene_geometry
         from jaxbreak.io.vtk import write_vtk_runs
