@@ -18,6 +18,7 @@ stdout carries a human summary, or with ``--json`` one JSON object.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -91,8 +92,12 @@ def _parse_mix(text: str | None):
     return mix
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog=PROG, description="Calibrate the jaxbreak breakage model (Denzel et al.: "
+_QUIET_HELP = "no progress bar and no compile lines on stderr"
+
+
+def build_parser(prog: str = PROG) -> argparse.ArgumentParser:
+    """The parser; ``prog``: the name in usage lines (``jaxbreak calibrate`` as a sub-command)."""
+    p = _Parser(prog=prog, description="Calibrate the jaxbreak breakage model (Denzel et al.: "
                 "replacement probabilities, Fig. 3; force law maxCF = a v, a = A m^b, Eq. 2).")
     sub = p.add_subparsers(dest="command", parser_class=_Parser, metavar="COMMAND")
     sub.required = True
@@ -128,6 +133,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "--out)")
     pp.add_argument("--no-plot", action="store_true", help="do not write a figure")
     pp.add_argument("--json", action="store_true", help="print a JSON summary to stdout")
+    pp.add_argument("--quiet", action="store_true", help=_QUIET_HELP)
 
     pf = sub.add_parser(
         "force-law", help="fit maxCF = a v per mass and a = A m^b to impacts",
@@ -143,6 +149,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "MODEL_force_law.png beside --out)")
     pf.add_argument("--no-plot", action="store_true", help="do not write a figure")
     pf.add_argument("--json", action="store_true", help="print a JSON summary to stdout")
+    pf.add_argument("--quiet", action="store_true", help=_QUIET_HELP)
     from calibration.impacts import add_simulate_arguments
 
     add_simulate_arguments(pf)
@@ -256,39 +263,42 @@ def _run(args) -> tuple[dict, str]:
     return res.summary, _human_force_law(res)
 
 
-def main(argv=None) -> int:
+def main(argv=None, prog: str = PROG) -> int:
     """Run the CLI; returns the exit status (0 ok, 1 bad input, 2 usage error, 130
-    interrupted).  Every failure is one line on stderr; with ``argv=None`` (the real command
-    line) Ctrl-C ends the process at once with status 130."""
+    interrupted).  Every failure is one line on stderr (``<prog>: error: ...``; ``prog`` is
+    ``jaxbreak calibrate`` when run as a sub-command of the ``jaxbreak`` script); with
+    ``argv=None`` (the real command line) Ctrl-C ends the process at once with status 130."""
     from jaxbreak.core.messages import error_line, install_interrupt_handler, interrupted
 
     if argv is None:
-        install_interrupt_handler([PROG])
+        install_interrupt_handler([prog])
     try:
-        return _main(argv)
+        return _main(argv, prog)
     except KeyboardInterrupt:
-        return interrupted(PROG, exit_now=argv is None)
+        return interrupted(prog, exit_now=argv is None)
     except SystemExit:
         raise
     except Exception as err:  # noqa: BLE001 - the one place every failure becomes one line
-        print(f"{PROG}: error: {error_line(err)}", file=sys.stderr)
+        print(f"{prog}: error: {error_line(err)}", file=sys.stderr)
         return 1
 
 
-def _main(argv) -> int:
+def _main(argv, prog=PROG) -> int:
     import matplotlib
 
+    from jaxbreak.core.progress import quiet
+
     matplotlib.use("Agg")
-    parser = build_parser()
+    parser = build_parser(prog)
     try:
         args = parser.parse_args(argv)
     except _UsageError as err:
-        print(f"{PROG}: error: {err} (see --help)", file=sys.stderr)
+        print(f"{prog}: error: {err} (see --help)", file=sys.stderr)
         return 2
     except SystemExit as ex:  # --help
         return int(ex.code or 0)
     _check_outputs(args)   # every output path before any work
-    with warnings.catch_warnings(record=True) as caught:
+    with warnings.catch_warnings(record=True) as caught, quiet(True) if args.quiet else contextlib.nullcontext():
         warnings.simplefilter("always")
         summary, human = _run(args)
     notes = [" ".join(str(w.message).split()) for w in caught]
@@ -298,5 +308,5 @@ def _main(argv) -> int:
     else:
         print(human)
     for n in notes:
-        print(f"{PROG}: warning: {n}", file=sys.stderr)
+        print(f"{prog}: warning: {n}", file=sys.stderr)
     return 0

@@ -23,6 +23,7 @@ import numpy as np
 from jaxbreak.broadphase.contact_lists import (allocate_pairs, overflowed, reallocate_pairs, resize_pairs,
                                               wall_capacity_for)
 from jaxbreak.core.errors import NONFINITE, ErrorCode, describe_errors
+from jaxbreak.core.progress import Progress, note
 from jaxbreak.core.validation import resolve_capacity
 from jaxbreak.io.results import write_result
 from jaxbreak.observables import default_record
@@ -113,6 +114,8 @@ def _executable(cfg, n, record, batched, args, timings):
     key = (cfg, n, record, batched, tree, tuple((x.shape, str(x.dtype)) for x in leaves))
     exe = _EXECUTABLES.get(key)
     if exe is None:
+        note(f"compiling the step ({args[1].capacity} slots{', replicates vmapped' if batched else ''}, "
+             f"chunks of {n} steps) ...")
         t0 = time.perf_counter()
         exe = _compiled_chunk(cfg, n, record, batched).lower(*args).compile()
         timings["compile_s"] = timings.get("compile_s", 0.0) + time.perf_counter() - t0
@@ -187,7 +190,10 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
       record: ``fn(state, n_contacts, params) -> pytree`` of per-step values, stacked over
         steps (a module-level function: it is part of the compile cache key).  With
         replicates the records are (R, steps, ...).
-      progress: tqdm bar over chunks (default: when more than 10 chunks).
+      progress: tqdm bar with ETA on stderr, updated per chunk: None (default) once the run
+        has taken :data:`jaxbreak.core.progress.AUTO_AFTER_S` seconds, True always, False
+        never; none at all when quiet (:func:`jaxbreak.core.progress.set_quiet`, ``--quiet``).
+        A line on stderr announces every compile.
       throw: raise :class:`SimulationError` on a sticky error bit (else return, bits set).
       output: HDF5 path for frames + records + summary (written atomically).
       max_neighbors: initial neighbour-list width K (default: measured on ``state``); the
@@ -254,22 +260,17 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
         # not capped at C x P: the list length must not depend on the slots (growing runs)
         cfg = dataclasses.replace(cfg, wall_capacity=wall_capacity)
     chunk_steps = int(min(chunk_steps, max(n_steps, 1)))
-    n_chunks = math.ceil(n_steps / chunk_steps) if n_steps else 0
     if sample_every is not None:
         every_chunks = max(1, int(round(sample_every / chunk_steps)))
     else:
         every_chunks = None
     frames = [_frame(state)]
     records = []
-    show = (n_chunks > 10) if progress is None else progress
-    bar = None
-    if show:
-        from tqdm.auto import tqdm
-        bar = tqdm(total=n_steps, unit="step", desc="jaxbreak")
+    # a bar with ETA once the run has taken a few seconds (None), always (True) or never
+    bar = Progress(n_steps, show=progress, desc="jaxbreak")
 
     def fail(message):
-        if bar is not None:
-            bar.close()
+        bar.close()
         raise SimulationError(message)
 
     done = 0
@@ -329,16 +330,14 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
         records.append(jax.tree_util.tree_map(np.asarray, rec))
         done += n
         k += 1
-        if bar is not None:
-            bar.update(n)
+        bar.update(n)
         if every_chunks is not None and (k % every_chunks == 0 or done == n_steps):
             frames.append(_frame(state))
         elif every_chunks is None and done == n_steps:
             frames.append(_frame(state))
         if errors and throw:
             fail(f"step {int(np.max(state.step))}: {describe_errors(errors)}")
-    if bar is not None:
-        bar.close()
+    bar.close()
     if slots.fixed and slots.growing:
         state = resize_state(state, slots.storage)
         if pairs is not None:

@@ -5,6 +5,7 @@ Errors are one line on stderr and a non-zero exit code, never a traceback.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 
@@ -116,7 +117,22 @@ def build_parser():
     _add_drop(sub)
     for extra in _EXTRA_COMMANDS:
         extra(sub)
+    for p in sub.choices.values():
+        p.add_argument("--quiet", action="store_true", help=_QUIET_HELP)
+    # listed here for --help; its arguments are parsed by calibration.cli (see main)
+    sub.add_parser("calibrate", add_help=False, help="calibrate the breakage model: probabilities | force-law "
+                   "(the same as python -m jaxbreak.calibrate; jaxbreak calibrate --help)")
     return parser
+
+
+_QUIET_HELP = "no progress bar and no compile lines on stderr"
+
+
+def _calibrate(argv) -> int:
+    """``jaxbreak calibrate ARGS``: :func:`calibration.cli.main` under the name ``jaxbreak calibrate``."""
+    from calibration.cli import main as calibration_main
+
+    return calibration_main(argv, prog="jaxbreak calibrate")
 
 
 def _add_impact25(sub):
@@ -343,12 +359,18 @@ def main(argv=None) -> int:
     name = [prog]
     if argv is None:
         install_interrupt_handler(name)
+    words = sys.argv[1:] if argv is None else list(argv)
+    if words[:1] == ["calibrate"]:
+        name[0] = "jaxbreak calibrate"
+        return _calibrate(words[1:])
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
         prog = name[0] = f"jaxbreak {args.command}"
         check_command_outputs(args)   # every output path, before any work
-        with one_line_warnings(prog):
+        from jaxbreak.core.progress import quiet
+
+        with one_line_warnings(prog), quiet(True) if args.quiet else contextlib.nullcontext():
             from jaxbreak.cli.compile_cache import enable_compilation_cache
 
             enable_compilation_cache()   # before anything is compiled: warm runs skip XLA compiles

@@ -187,6 +187,9 @@ def run_drop(opts: DropOptions, *, shape: ShapeTemplate | None = None, return_re
 
     fn = _batched_drop(scene.step_config(), n_steps, drop_record if vtk is None else drop_pose_record)
     params = scene.params()
+    from jaxbreak.core.progress import note
+
+    note(f"compiling the drop test ({n} orientation{'s' if n > 1 else ''} vmapped, {n_steps} steps) ...")
     t0 = time.perf_counter()
     exe = fn.lower(params, batch).compile()      # compile apart from the run, to report both
     t1 = time.perf_counter()

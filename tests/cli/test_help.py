@@ -18,7 +18,7 @@ def _commands():
     return sub.choices
 
 
-@pytest.mark.parametrize("command", sorted(_commands()))
+@pytest.mark.parametrize("command", sorted(set(_commands()) - {"calibrate"}))   # calibrate: tests/cli/test_progress.py
 def test_help_of_every_command_shows_every_default(command, capsys):
     with pytest.raises(SystemExit) as exit_:
         main([command, "--help"])
