@@ -31,7 +31,7 @@ from jaxbreak.step import make_step
 from jaxbreak.world.scene import Scene, SceneParams, StepConfig
 from jaxbreak.world.state import ParticleState, capacity_bucket, live_extent, resize_state
 
-__all__ = ["simulate", "run_steps", "SimulationResult", "SimulationError", "MAX_CAPACITY"]
+__all__ = ["simulate", "run_steps", "SimulationResult", "SimulationError", "MAX_CAPACITY", "chunk_lengths"]
 
 
 class SimulationError(RuntimeError):
@@ -178,7 +178,7 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
              params: SceneParams | None = None, max_neighbors: int | None = None,
              wall_capacity: int | str | None = "auto", active_capacity: int | str | None = "auto",
              capacity: int | str | None = "auto", initial_capacity: int | None = None,
-             max_capacity: int = MAX_CAPACITY) -> SimulationResult:
+             max_capacity: int = MAX_CAPACITY, frame_every: int | None = None) -> SimulationResult:
     """Run ``n_steps`` steps of ``scene`` from ``state`` (one state, or replicates stacked
     on a leading axis: then one vmapped run, without particle contacts).
 
@@ -218,6 +218,10 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
       initial_capacity: the first slot window of a growing run (scenes estimate it from
         the model's expected fragments); max_capacity: the most slots "auto" may grow to.
       Every capacity that overflows is grown and its chunk re-run (never a silent loss).
+      frame_every: keep a frame exactly every this many steps (and the first and last),
+        independent of ``chunk_steps``: each interval is run as ceil(frame_every /
+        chunk_steps) chunks of two lengths at most (:func:`chunk_lengths`); not with
+        ``sample_every``.
     """
     if int(n_steps) != n_steps or n_steps < 0:
         raise ValueError(f"n_steps must be a non-negative integer, got {n_steps!r}")
@@ -260,6 +264,14 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
         # not capped at C x P: the list length must not depend on the slots (growing runs)
         cfg = dataclasses.replace(cfg, wall_capacity=wall_capacity)
     chunk_steps = int(min(chunk_steps, max(n_steps, 1)))
+    if frame_every is not None:
+        if sample_every is not None:
+            raise ValueError("give sample_every or frame_every, not both")
+        if int(frame_every) != frame_every or frame_every < 1:
+            raise ValueError(f"frame_every must be a positive integer (steps), got {frame_every!r}")
+        frame_every = int(frame_every)
+        interval = chunk_lengths(frame_every, chunk_steps)
+        starts = np.cumsum([0] + interval[:-1]).tolist()
     if sample_every is not None:
         every_chunks = max(1, int(round(sample_every / chunk_steps)))
     else:
@@ -279,7 +291,7 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
     timings = {"compile_s": 0.0, "run_s": 0.0}
     t_start = time.perf_counter()
     while done < n_steps:
-        n = min(chunk_steps, n_steps - done)
+        n = min(chunk_steps if frame_every is None else interval[starts.index(done % frame_every)], n_steps - done)
         exe = _executable(cfg, n, record, batched, (params, state, pairs), timings)
         t0 = time.perf_counter()
         new_state, new_pairs, rec = jax.block_until_ready(exe(params, state, pairs))
@@ -331,7 +343,10 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
         done += n
         k += 1
         bar.update(n)
-        if every_chunks is not None and (k % every_chunks == 0 or done == n_steps):
+        if frame_every is not None:
+            if done % frame_every == 0 or done == n_steps:
+                frames.append(_frame(state))
+        elif every_chunks is not None and (k % every_chunks == 0 or done == n_steps):
             frames.append(_frame(state))
         elif every_chunks is None and done == n_steps:
             frames.append(_frame(state))
@@ -351,6 +366,15 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
     if output is not None:
         write_result(output, result, summary=summary or {}, scene=scene)
     return result
+
+
+def chunk_lengths(frame_every: int, chunk_steps: int) -> list:
+    """The chunk lengths of one frame interval: ``ceil(frame_every / chunk_steps)`` chunks, as
+    even as possible (two distinct lengths at most, so at most two compiled chunks), summing
+    to ``frame_every`` steps, none longer than ``chunk_steps``."""
+    m = -(-int(frame_every) // int(chunk_steps))
+    q, r = divmod(int(frame_every), m)
+    return [q + 1] * r + [q] * (m - r)
 
 
 def _grown_wall_capacity(old, estimate):

@@ -164,6 +164,8 @@ def _add_impact25(sub):
     p.add_argument("--csv", default=None, metavar="FILE", help=_CSV_HELP)
     p.add_argument("--json", action="store_true", help=_JSON_HELP)
     p.add_argument("--vtk", default=None, metavar="DIR", help=_VTK_HELP)
+    p.add_argument("--frame-every", type=float, default=_default(O, "frame_every"), metavar="SECONDS",
+                   help=_FRAME_HELP)
     p.set_defaults(func=_run_impact25)
 
 
@@ -174,7 +176,8 @@ def _run_impact25(args):
     out = run_impact(ImpactOptions(
         velocity=args.velocity, replicates=args.replicates, model=args.model, n_particles=args.particles,
         resolution=args.resolution, levels=args.levels, delay=args.delay, stiffness=args.stiffness, dt=args.dt,
-        dtype=args.dtype, seed=args.seed, explosion_offset=args.offset, capacity=args.capacity), vtk=args.vtk)
+        dtype=args.dtype, seed=args.seed, explosion_offset=args.offset, capacity=args.capacity,
+        frame_every=args.frame_every), vtk=args.vtk)
     from jaxbreak.cli.output import write_psd_outputs
 
     out.update(write_psd_outputs(out, png=args.png, csv=args.csv, title=f"impact25, v = {args.velocity:g} m/s"))
@@ -225,6 +228,8 @@ def _add_shatter(sub):
     p.add_argument("--csv", default=None, metavar="FILE", help=_CSV_HELP)
     p.add_argument("--json", action="store_true", help=_JSON_HELP)
     p.add_argument("--vtk", default=None, metavar="DIR", help=_VTK_HELP)
+    p.add_argument("--frame-every", type=float, default=_default(O, "frame_every"), metavar="SECONDS",
+                   help=_FRAME_HELP)
     p.set_defaults(func=_run_shatter)
 
 
@@ -236,7 +241,8 @@ def _run_shatter(args):
         n_particles=args.particles, height=args.height, duration=args.duration, resolution=args.resolution,
         breakage=not args.no_breakage, particle_contact=not args.no_particle_contact, levels=args.levels,
         stiffness=args.stiffness, dt=args.dt, dtype=args.dtype, seed=args.seed, model=args.model,
-        exact_polyhedra=args.exact_polyhedra, capacity=args.capacity), output=args.out, png=args.png, vtk=args.vtk)
+        exact_polyhedra=args.exact_polyhedra, capacity=args.capacity, frame_every=args.frame_every),
+        output=args.out, png=args.png, vtk=args.vtk)
     out.pop("_result", None)
     out.update(output=args.out, png=args.png, vtk=args.vtk)
     from jaxbreak.cli.output import psd_png_beside, write_psd_outputs
@@ -268,6 +274,8 @@ def _add_chute(sub):
     p.add_argument("--csv", default=None, metavar="FILE", help=_CSV_HELP)
     p.add_argument("--json", action="store_true", help=_JSON_HELP)
     p.add_argument("--vtk", default=None, metavar="DIR", help=_VTK_HELP)
+    p.add_argument("--frame-every", type=float, default=_default(O, "frame_every"), metavar="SECONDS",
+                   help=_FRAME_HELP)
     p.set_defaults(func=_run_chute)
 
 
@@ -277,7 +285,8 @@ def _run_chute(args):
     _x64(args)
     out = run_chute(ChuteOptions(mass_flow=args.mass_flow, duration=args.duration, shape=args.shape,
                                  resolution=args.resolution, walls_stl=tuple(args.stl), dt=args.dt,
-                                 dtype=args.dtype, seed=args.seed), output=args.out, png=args.png, vtk=args.vtk)
+                                 dtype=args.dtype, seed=args.seed, frame_every=args.frame_every),
+                    output=args.out, png=args.png, vtk=args.vtk)
     out.pop("_result", None)
     out.update(output=args.out, png=args.png, vtk=args.vtk)
     from jaxbreak.cli.output import psd_png_beside, write_psd_outputs
@@ -308,6 +317,8 @@ def _run_bench(args):
     return run_bench(BenchOptions(n=args.n, steps=args.steps, shape=args.shape, dtype=args.dtype, repeats=args.repeats))
 
 
+_FRAME_HELP = ("keep a frame (result file, --vtk) every SECONDS of simulated time, independent of the chunk "
+               "length (default: one per chunk)")
 _CSV_HELP = "write the PSD (mass fraction per size class, std, expected, per replicate) as CSV here"
 _VTK_HELP = ("write a ParaView time series into folder DIR (made if missing): particles.pvd (polyhedra), "
              "spheres.pvd (points with a radius), walls.vtu")

@@ -44,8 +44,12 @@ class ChuteOptions:
     walls_stl: tuple = ()             # the user's own chute meshes (replace the generated ones)
     exact_polyhedra: bool = False
     chunk_steps: int = 2000
+    frame_every: float | None = None  # [s] a frame (result file, VTK) on this clock; None: one per chunk
 
     def __post_init__(self):
+        from jaxbreak.scenes.impact25 import _check_frame_every
+
+        _check_frame_every(self.frame_every)
         for name in ("mass_flow", "duration", "belt_speed", "drop_height", "stiffness"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -155,8 +159,10 @@ def run_chute(opts: ChuteOptions, *, output: str | None = None, png: str | None 
     state = scene.make_state(capacity=len(pos), position=pos, shape_id=sid, velocity=[opts.belt_speed, 0, 0],
                              seed=opts.seed)
     n_steps = int(math.ceil(opts.duration / scene.dt))
-    res = simulate(scene, state, n_steps, chunk_steps=opts.chunk_steps, sample_every=opts.chunk_steps,
-                   progress=progress)
+    from jaxbreak.scenes.impact25 import frame_options
+
+    res = simulate(scene, state, n_steps, chunk_steps=opts.chunk_steps, progress=progress,
+                   **frame_options(opts.frame_every, scene.dt, opts.chunk_steps))
     final = res.state
     p = np.asarray(final.position)
     m = np.asarray(final.mass, np.float64)

@@ -53,8 +53,10 @@ class ImpactOptions:
     velocity_factor: float | None = None
     surface_energy: float | None = None
     size_classes: tuple = DEFAULT_CLASSES
+    frame_every: float | None = None    # [s] a frame (--out, --vtk) on this clock; None: with --vtk, per chunk
 
     def __post_init__(self):
+        _check_frame_every(self.frame_every)
         for name in ("velocity", "diameter", "density", "stiffness"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -99,6 +101,19 @@ def sinter_breakage(*, diameter, density, resolution, size_classes, levels, patt
         cache_status = info.status
     setup = BreakageSetup(library, model, delay=delay, velocity_factor=velocity_factor, surface_energy=surface_energy)
     return library, model, setup, source, cache_status
+
+
+def frame_options(frame_every, dt, sample_every=None) -> dict:
+    """The runner's frame keywords for a scene option ``frame_every`` [s] (None: the scene's
+    ``sample_every`` steps): ``{"frame_every": round(frame_every / dt) steps}`` (at least one)."""
+    if frame_every is None:
+        return {"sample_every": sample_every}
+    return {"frame_every": max(1, int(round(frame_every / dt)))}
+
+
+def _check_frame_every(value):
+    if value is not None and not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+        raise ValueError(f"frame_every must be a positive number of seconds, got {value!r}")
 
 
 def auto_dt(kwargs, dt=None, cap=5e-6):
@@ -166,7 +181,8 @@ def run_impact(opts: ImpactOptions, *, library=None, return_states: bool = False
     capacity = "auto" if opts.capacity is None else int(opts.capacity)
     chunk = chunk_steps or max(n_steps // 4, 1)
     res = simulate(scene, batch, n_steps, chunk_steps=chunk, record=psd_record,
-                   capacity=capacity, initial_capacity=initial, sample_every=None if vtk is None else chunk)
+                   capacity=capacity, initial_capacity=initial,
+                   **frame_options(opts.frame_every, scene.dt, None if vtk is None else chunk))
     final, rec = res.state, res.records
     capacity = final.capacity
     cm = np.asarray(rec["class_mass"])[:, -1]          # (R, J) at the end

@@ -26,7 +26,7 @@ from jaxbreak.world.shapes import uv_sphere
 from jaxbreak.world.state import capacity_bucket
 from jaxbreak.runner import simulate
 from jaxbreak.world.walls import plane
-from jaxbreak.scenes.impact25 import DEFAULT_CLASSES, auto_dt, sinter_breakage
+from jaxbreak.scenes.impact25 import DEFAULT_CLASSES, auto_dt, frame_options, sinter_breakage
 
 __all__ = ["ShatterOptions", "shatter_scene", "run_shatter"]
 
@@ -54,8 +54,12 @@ class ShatterOptions:
     chunk_steps: int = 1000
     exact_polyhedra: bool = False
     explosion_offset: float = 0.0     # [m]; negative: fragments start overlapping (§3.3)
+    frame_every: float | None = None  # [s] a frame (result file, VTK) on this clock; None: one per chunk
 
     def __post_init__(self):
+        from jaxbreak.scenes.impact25 import _check_frame_every
+
+        _check_frame_every(self.frame_every)
         for name in ("height", "duration", "diameter", "density", "stiffness", "plate_half_width"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -146,7 +150,8 @@ def run_shatter(opts: ShatterOptions, *, output: str | None = None, png: str | N
                "resolution": opts.resolution, **extra}
     record = psd_record if opts.breakage else None
     kw = {"record": record} if record is not None else {}
-    res = simulate(scene, state, n_steps, chunk_steps=opts.chunk_steps, sample_every=opts.chunk_steps,
+    res = simulate(scene, state, n_steps, chunk_steps=opts.chunk_steps,
+                   **frame_options(opts.frame_every, scene.dt, opts.chunk_steps),
                    progress=progress, capacity="auto" if opts.capacity is None else int(opts.capacity),
                    initial_capacity=initial, **kw)
     summary.update(capacity=res.state.capacity, initial_capacity=initial, capacity_reallocations=res.reallocations,
