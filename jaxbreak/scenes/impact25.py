@@ -179,7 +179,7 @@ def run_impact(opts: ImpactOptions, *, library=None, return_states: bool = False
               for r in range(opts.replicates)]
     batch = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
     capacity = "auto" if opts.capacity is None else int(opts.capacity)
-    chunk = chunk_steps or max(math.ceil(n_steps / 4), 1)   # four chunks, no one-step remainder (one compile)
+    chunk = chunk_steps or max(math.ceil(n_steps / 4), 1)   # four chunks (the last one up to 3 steps shorter)
     res = simulate(scene, batch, n_steps, chunk_steps=chunk, record=psd_record,
                    capacity=capacity, initial_capacity=initial,
                    **frame_options(opts.frame_every, scene.dt, None if vtk is None else chunk))
