@@ -23,6 +23,7 @@ import numpy as np
 from jaxbreak.broadphase.contact_lists import (allocate_pairs, overflowed, pair_capacity_for, reallocate_pairs,
                                               resize_pairs, wall_capacity_for)
 from jaxbreak.core.errors import NONFINITE, ErrorCode, describe_errors
+from jaxbreak.core.progress import Progress, note
 from jaxbreak.core.validation import resolve_capacity
 from jaxbreak.io.results import write_result
 from jaxbreak.observables import default_record
@@ -30,7 +31,7 @@ from jaxbreak.step import make_step
 from jaxbreak.world.scene import Scene, SceneParams, StepConfig
 from jaxbreak.world.state import ParticleState, capacity_bucket, live_extent, resize_state
 
-__all__ = ["simulate", "run_steps", "SimulationResult", "SimulationError", "MAX_CAPACITY"]
+__all__ = ["simulate", "run_steps", "SimulationResult", "SimulationError", "MAX_CAPACITY", "chunk_lengths"]
 
 
 class SimulationError(RuntimeError):
@@ -119,6 +120,8 @@ def _executable(cfg, n, record, batched, args, timings):
     key = (cfg, n, record, batched, tree, tuple((x.shape, str(x.dtype)) for x in leaves))
     exe = _EXECUTABLES.get(key)
     if exe is None:
+        note(f"compiling the step ({args[1].capacity} slots{', replicates vmapped' if batched else ''}, "
+             f"chunks of {n} steps) ...")
         t0 = time.perf_counter()
         exe = _compiled_chunk(cfg, n, record, batched).lower(*args).compile()
         timings["compile_s"] = timings.get("compile_s", 0.0) + time.perf_counter() - t0
@@ -182,7 +185,7 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
              params: SceneParams | None = None, max_neighbors: int | None = None,
              wall_capacity: int | str | None = "auto", active_capacity: int | str | None = "auto",
              capacity: int | str | None = "auto", initial_capacity: int | None = None,
-             max_capacity: int = MAX_CAPACITY) -> SimulationResult:
+             max_capacity: int = MAX_CAPACITY, frame_every: int | None = None) -> SimulationResult:
     """Run ``n_steps`` steps of ``scene`` from ``state`` (one state, or replicates stacked
     on a leading axis: then one vmapped run, without particle contacts).
 
@@ -194,7 +197,10 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
       record: ``fn(state, n_contacts, params) -> pytree`` of per-step values, stacked over
         steps (a module-level function: it is part of the compile cache key).  With
         replicates the records are (R, steps, ...).
-      progress: tqdm bar over chunks (default: when more than 10 chunks).
+      progress: tqdm bar with ETA on stderr, updated per chunk: None (default) once the run
+        has taken :data:`jaxbreak.core.progress.AUTO_AFTER_S` seconds, True always, False
+        never; none at all when quiet (:func:`jaxbreak.core.progress.set_quiet`, ``--quiet``).
+        A line on stderr announces every compile.
       throw: raise :class:`SimulationError` on a sticky error bit (else return, bits set).
       output: HDF5 path for frames + records + summary (written atomically).
       max_neighbors: initial neighbour-list width K (default: measured on ``state``); the
@@ -219,6 +225,10 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
       initial_capacity: the first slot window of a growing run (scenes estimate it from
         the model's expected fragments); max_capacity: the most slots "auto" may grow to.
       Every capacity that overflows is grown and its chunk re-run (never a silent loss).
+      frame_every: keep a frame exactly every this many steps (and the first and last),
+        independent of ``chunk_steps``: each interval is run as ceil(frame_every /
+        chunk_steps) chunks of two lengths at most (:func:`chunk_lengths`); not with
+        ``sample_every``.
     """
     if int(n_steps) != n_steps or n_steps < 0:
         raise ValueError(f"n_steps must be a non-negative integer, got {n_steps!r}")
@@ -263,22 +273,25 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
     if cfg.pair_buckets is not None:   # polyhedron pairs by size class: capacities measured here
         cfg = dataclasses.replace(cfg, pair_capacity=pair_capacity_for(cfg, params, state, pairs))
     chunk_steps = int(min(chunk_steps, max(n_steps, 1)))
-    n_chunks = math.ceil(n_steps / chunk_steps) if n_steps else 0
+    if frame_every is not None:
+        if sample_every is not None:
+            raise ValueError("give sample_every or frame_every, not both")
+        if int(frame_every) != frame_every or frame_every < 1:
+            raise ValueError(f"frame_every must be a positive integer (steps), got {frame_every!r}")
+        frame_every = int(frame_every)
+        interval = chunk_lengths(frame_every, chunk_steps)
+        starts = np.cumsum([0] + interval[:-1]).tolist()
     if sample_every is not None:
         every_chunks = max(1, int(round(sample_every / chunk_steps)))
     else:
         every_chunks = None
     frames = [_frame(state)]
     records = []
-    show = (n_chunks > 10) if progress is None else progress
-    bar = None
-    if show:
-        from tqdm.auto import tqdm
-        bar = tqdm(total=n_steps, unit="step", desc="jaxbreak")
+    # a bar with ETA once the run has taken a few seconds (None), always (True) or never
+    bar = Progress(n_steps, show=progress, desc="jaxbreak")
 
     def fail(message):
-        if bar is not None:
-            bar.close()
+        bar.close()
         raise SimulationError(message)
 
     done = 0
@@ -287,7 +300,7 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
     timings = {"compile_s": 0.0, "run_s": 0.0}
     t_start = time.perf_counter()
     while done < n_steps:
-        n = min(chunk_steps, n_steps - done)
+        n = min(chunk_steps if frame_every is None else interval[starts.index(done % frame_every)], n_steps - done)
         exe = _executable(cfg, n, record, batched, (params, state, pairs), timings)
         t0 = time.perf_counter()
         new_state, new_pairs, rec = jax.block_until_ready(exe(params, state, pairs))
@@ -345,16 +358,17 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
         records.append(jax.tree_util.tree_map(np.asarray, rec))
         done += n
         k += 1
-        if bar is not None:
-            bar.update(n)
-        if every_chunks is not None and (k % every_chunks == 0 or done == n_steps):
+        bar.update(n)
+        if frame_every is not None:
+            if done % frame_every == 0 or done == n_steps:
+                frames.append(_frame(state))
+        elif every_chunks is not None and (k % every_chunks == 0 or done == n_steps):
             frames.append(_frame(state))
         elif every_chunks is None and done == n_steps:
             frames.append(_frame(state))
         if errors and throw:
             fail(f"step {int(np.max(state.step))}: {describe_errors(errors)}")
-    if bar is not None:
-        bar.close()
+    bar.close()
     if slots.fixed and slots.growing:
         state = resize_state(state, slots.storage)
         if pairs is not None:
@@ -368,6 +382,15 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
     if output is not None:
         write_result(output, result, summary=summary or {}, scene=scene)
     return result
+
+
+def chunk_lengths(frame_every: int, chunk_steps: int) -> list:
+    """The chunk lengths of one frame interval: ``ceil(frame_every / chunk_steps)`` chunks, as
+    even as possible (two distinct lengths at most, so at most two compiled chunks), summing
+    to ``frame_every`` steps, none longer than ``chunk_steps``."""
+    m = -(-int(frame_every) // int(chunk_steps))
+    q, r = divmod(int(frame_every), m)
+    return [q + 1] * r + [q] * (m - r)
 
 
 def _grown_wall_capacity(old, estimate):

@@ -5,6 +5,7 @@ Errors are one line on stderr and a non-zero exit code, never a traceback.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 
@@ -124,7 +125,22 @@ def build_parser():
     _add_drop(sub)
     for extra in _EXTRA_COMMANDS:
         extra(sub)
+    for p in sub.choices.values():
+        p.add_argument("--quiet", action="store_true", help=_QUIET_HELP)
+    # listed here for --help; its arguments are parsed by calibration.cli (see main)
+    sub.add_parser("calibrate", add_help=False, help="calibrate the breakage model: probabilities | force-law "
+                   "(the same as python -m jaxbreak.calibrate; jaxbreak calibrate --help)")
     return parser
+
+
+_QUIET_HELP = "no progress bar and no compile lines on stderr"
+
+
+def _calibrate(argv) -> int:
+    """``jaxbreak calibrate ARGS``: :func:`calibration.cli.main` under the name ``jaxbreak calibrate``."""
+    from calibration.cli import main as calibration_main
+
+    return calibration_main(argv, prog="jaxbreak calibrate")
 
 
 def _add_impact25(sub):
@@ -156,6 +172,8 @@ def _add_impact25(sub):
     p.add_argument("--csv", default=None, metavar="FILE", help=_CSV_HELP)
     p.add_argument("--json", action="store_true", help=_JSON_HELP)
     p.add_argument("--vtk", default=None, metavar="DIR", help=_VTK_HELP)
+    p.add_argument("--frame-every", type=float, default=_default(O, "frame_every"), metavar="SECONDS",
+                   help=_FRAME_HELP)
     p.set_defaults(func=_run_impact25)
 
 
@@ -166,7 +184,8 @@ def _run_impact25(args):
     out = run_impact(ImpactOptions(
         velocity=args.velocity, replicates=args.replicates, model=args.model, n_particles=args.particles,
         resolution=args.resolution, levels=args.levels, delay=args.delay, stiffness=args.stiffness, dt=args.dt,
-        dtype=args.dtype, seed=args.seed, explosion_offset=args.offset, capacity=args.capacity), vtk=args.vtk)
+        dtype=args.dtype, seed=args.seed, explosion_offset=args.offset, capacity=args.capacity,
+        frame_every=args.frame_every), vtk=args.vtk)
     from jaxbreak.cli.output import write_psd_outputs
 
     out.update(write_psd_outputs(out, png=args.png, csv=args.csv, title=f"impact25, v = {args.velocity:g} m/s"))
@@ -212,10 +231,13 @@ def _add_shatter(sub):
                    help="fixed number of particle slots (default: grown on demand from the expected fragments)")
     p.add_argument("--out", default="shatter.h5", help="HDF5 result file (docs/results_format.md)")
     p.add_argument("--png", default="shatter.png",
-                   help="snapshot coloured by particle mass, and the PSD bar chart beside it (NAME_psd.png)")
+                   help="3-D snapshot (particles as their polyhedra coloured by size class, plate and walls), "
+                        "and the PSD bar chart beside it (NAME_psd.png)")
     p.add_argument("--csv", default=None, metavar="FILE", help=_CSV_HELP)
     p.add_argument("--json", action="store_true", help=_JSON_HELP)
     p.add_argument("--vtk", default=None, metavar="DIR", help=_VTK_HELP)
+    p.add_argument("--frame-every", type=float, default=_default(O, "frame_every"), metavar="SECONDS",
+                   help=_FRAME_HELP)
     p.set_defaults(func=_run_shatter)
 
 
@@ -227,7 +249,8 @@ def _run_shatter(args):
         n_particles=args.particles, height=args.height, duration=args.duration, resolution=args.resolution,
         breakage=not args.no_breakage, particle_contact=not args.no_particle_contact, levels=args.levels,
         stiffness=args.stiffness, dt=args.dt, dtype=args.dtype, seed=args.seed, model=args.model,
-        exact_polyhedra=args.exact_polyhedra, capacity=args.capacity), output=args.out, png=args.png, vtk=args.vtk)
+        exact_polyhedra=args.exact_polyhedra, capacity=args.capacity, frame_every=args.frame_every),
+        output=args.out, png=args.png, vtk=args.vtk)
     out.pop("_result", None)
     out.update(output=args.out, png=args.png, vtk=args.vtk)
     from jaxbreak.cli.output import psd_png_beside, write_psd_outputs
@@ -265,10 +288,13 @@ def _add_chute(sub):
     p.add_argument("--seed", type=int, default=_default(O, "seed"), help=_SEED_HELP)
     p.add_argument("--out", default="chute.h5", help="HDF5 result file (docs/results_format.md)")
     p.add_argument("--png", default="chute.png",
-                   help="snapshot coloured by particle mass, and the outlet PSD chart beside it (NAME_psd.png)")
+                   help="3-D snapshot (particles as their polyhedra coloured by size, chute walls and belts), "
+                        "and the outlet PSD chart beside it (NAME_psd.png)")
     p.add_argument("--csv", default=None, metavar="FILE", help=_CSV_HELP)
     p.add_argument("--json", action="store_true", help=_JSON_HELP)
     p.add_argument("--vtk", default=None, metavar="DIR", help=_VTK_HELP)
+    p.add_argument("--frame-every", type=float, default=_default(O, "frame_every"), metavar="SECONDS",
+                   help=_FRAME_HELP)
     p.set_defaults(func=_run_chute)
 
 
@@ -279,7 +305,8 @@ def _run_chute(args):
     out = run_chute(ChuteOptions(mass_flow=args.mass_flow, duration=args.duration, shape=args.shape,
                                  resolution=args.resolution, walls_stl=tuple(args.stl), dt=args.dt,
                                  dtype=args.dtype, seed=args.seed, breakage=args.breakage, levels=args.levels,
-                                 model=args.model), output=args.out, png=args.png, vtk=args.vtk)
+                                 model=args.model, frame_every=args.frame_every),
+                    output=args.out, png=args.png, vtk=args.vtk)
     out.pop("_result", None)
     out.update(output=args.out, png=args.png, vtk=args.vtk)
     from jaxbreak.cli.output import psd_png_beside, write_psd_outputs
@@ -311,6 +338,8 @@ def _run_bench(args):
     return run_bench(BenchOptions(n=args.n, steps=args.steps, shape=args.shape, dtype=args.dtype, repeats=args.repeats))
 
 
+_FRAME_HELP = ("keep a frame (result file, --vtk) every SECONDS of simulated time, independent of the chunk "
+               "length (default: one per chunk)")
 _CSV_HELP = "write the PSD (mass fraction per size class, std, expected, per replicate) as CSV here"
 _VTK_HELP = ("write a ParaView time series into folder DIR (made if missing): particles.pvd (polyhedra), "
              "spheres.pvd (points with a radius), walls.vtu")
@@ -362,12 +391,18 @@ def main(argv=None) -> int:
     name = [prog]
     if argv is None:
         install_interrupt_handler(name)
+    words = sys.argv[1:] if argv is None else list(argv)
+    if words[:1] == ["calibrate"]:
+        name[0] = "jaxbreak calibrate"
+        return _calibrate(words[1:])
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
         prog = name[0] = f"jaxbreak {args.command}"
         check_command_outputs(args)   # every output path, before any work
-        with one_line_warnings(prog):
+        from jaxbreak.core.progress import quiet
+
+        with one_line_warnings(prog), quiet(True) if args.quiet else contextlib.nullcontext():
             from jaxbreak.cli.compile_cache import enable_compilation_cache
 
             enable_compilation_cache()   # before anything is compiled: warm runs skip XLA compiles

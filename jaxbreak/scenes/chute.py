@@ -36,7 +36,7 @@ from jaxbreak.core.files import check_outputs
 from jaxbreak.core.size_classes import size_class_bounds
 from jaxbreak.world import materials as mat
 from jaxbreak.world.flow import FeedSpec, ImpactSpec, OutletSpec
-from jaxbreak.io.plots import snapshot_png
+from jaxbreak.io.plots import snapshot3d_png
 from jaxbreak.world.scene import Effects, Scene
 from jaxbreak.world.shapes import sphere, uv_sphere
 from jaxbreak.world.state import capacity_bucket
@@ -82,7 +82,12 @@ class ChuteOptions:
     outlet_box: tuple | None = None   # ((3,), (3,)) [m]; None: the end of the lower belt
     capacity: int | None = None       # particle slots (None: grow on demand)
 
+    frame_every: float | None = None  # [s] a frame (result file, VTK) on this clock; None: one per chunk
+
     def __post_init__(self):
+        from jaxbreak.scenes.impact25 import _check_frame_every
+
+        _check_frame_every(self.frame_every)
         if self.duration is None:
             object.__setattr__(self, "duration", DEFAULT_DURATION_BREAKAGE if self.breakage else DEFAULT_DURATION)
         for name in ("mass_flow", "duration", "belt_speed", "drop_height", "stiffness"):
@@ -360,12 +365,14 @@ def run_chute(opts: ChuteOptions, *, output: str | None = None, png: str | None 
     state = scene.make_state(capacity=1, position=np.zeros((0, 3)), seed=opts.seed)
     n_steps = int(math.ceil(opts.duration / scene.dt))
     initial = _initial_capacity(scene, opts)
+    from jaxbreak.scenes.impact25 import frame_options
+
     # the scene starts empty: first list sizes for the particles expected, not for none (each
     # overflow would grow a list, re-run the chunk and compile a new step)
-    res = simulate(scene, state, n_steps, chunk_steps=opts.chunk_steps, sample_every=opts.chunk_steps,
-                   progress=progress, record=chute_record,
+    res = simulate(scene, state, n_steps, chunk_steps=opts.chunk_steps, progress=progress, record=chute_record,
                    capacity="auto" if opts.capacity is None else int(opts.capacity), initial_capacity=initial,
-                   max_neighbors=16, active_capacity=max(64, initial // 2), wall_capacity=max(64, initial // 2))
+                   max_neighbors=16, active_capacity=max(64, initial // 2), wall_capacity=max(64, initial // 2),
+                   **frame_options(opts.frame_every, scene.dt, opts.chunk_steps))
     final = res.state
     acc = chute_accounting(scene, final)
     classes = list(scene.class_names)
@@ -397,8 +404,10 @@ def run_chute(opts: ChuteOptions, *, output: str | None = None, png: str | None 
     if output is not None:
         from jaxbreak.io.results import write_result
         write_result(output, res, summary=summary, scene=scene)
-    if png is not None:
-        snapshot_png(png, final.position, final.mass, final.alive, title=f"chute t = {float(final.time):.2f} s")
+    if png is not None:   # 3-D: particles as their polyhedra by size class, with the plate and walls
+        from jaxbreak.io.geometry import scene_geometry
+        snapshot3d_png(png, scene_geometry(scene), final.position, final.orientation, final.shape_id, final.alive,
+                       title=f"chute t = {float(final.time):.2f} s")
     if vtk is not None:
         from jaxbreak.io.geometry import scene_geometry
         from jaxbreak.io.vtk import write_vtk_runs
