@@ -22,6 +22,7 @@ import numpy as np
 
 from jaxbreak.broadphase.contact_lists import (allocate_pairs, overflowed, reallocate_pairs, resize_pairs,
                                               wall_capacity_for)
+from jaxbreak.core.devices import batch_compiler_options, batch_sharding
 from jaxbreak.core.errors import NONFINITE, ErrorCode, describe_errors
 from jaxbreak.core.validation import resolve_capacity
 from jaxbreak.io.results import write_result
@@ -57,6 +58,7 @@ class SimulationResult:
     reallocations: int = 0
     config: StepConfig | None = None
     timings: dict = dataclasses.field(default_factory=dict)
+    devices: int = 1
 
     @property
     def nbrs(self):
@@ -110,11 +112,12 @@ def _executable(cfg, n, record, batched, args, timings):
     """The compiled chunk for these static settings and argument shapes (compiled ahead of
     time, so that compile and run times are told apart)."""
     leaves, tree = jax.tree_util.tree_flatten(args)
-    key = (cfg, n, record, batched, tree, tuple((x.shape, str(x.dtype)) for x in leaves))
+    key = (cfg, n, record, batched, tree, tuple((x.shape, str(x.dtype), getattr(x, "sharding", None)) for x in leaves))
     exe = _EXECUTABLES.get(key)
     if exe is None:
         t0 = time.perf_counter()
-        exe = _compiled_chunk(cfg, n, record, batched).lower(*args).compile()
+        options = batch_compiler_options() if batched else None   # member results independent of R
+        exe = _compiled_chunk(cfg, n, record, batched).lower(*args).compile(options)
         timings["compile_s"] = timings.get("compile_s", 0.0) + time.perf_counter() - t0
         while len(_EXECUTABLES) >= _MAX_EXECUTABLES:
             _EXECUTABLES.popitem(last=False)
@@ -175,7 +178,7 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
              params: SceneParams | None = None, max_neighbors: int | None = None,
              wall_capacity: int | str | None = "auto", active_capacity: int | str | None = "auto",
              capacity: int | str | None = "auto", initial_capacity: int | None = None,
-             max_capacity: int = MAX_CAPACITY) -> SimulationResult:
+             max_capacity: int = MAX_CAPACITY, devices: int | None = None) -> SimulationResult:
     """Run ``n_steps`` steps of ``scene`` from ``state`` (one state, or replicates stacked
     on a leading axis: then one vmapped run, without particle contacts).
 
@@ -212,6 +215,9 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
       initial_capacity: the first slot window of a growing run (scenes estimate it from
         the model's expected fragments); max_capacity: the most slots "auto" may grow to.
       Every capacity that overflows is grown and its chunk re-run (never a silent loss).
+      devices: replicates only: shard the batch axis over the first this many visible
+        devices (None: all, at most one per replicate; :mod:`jaxbreak.core.devices`); the
+        results equal the one-device run bit for bit.  ``result.devices`` says how many.
     """
     if int(n_steps) != n_steps or n_steps < 0:
         raise ValueError(f"n_steps must be a non-negative integer, got {n_steps!r}")
@@ -223,6 +229,9 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
     if batched and scene.effects.particle_contact:
         raise ValueError("replicates (a batched state) are run without particle contacts; run scenes with "
                          "particle contacts one state at a time")
+    layout = batch_sharding(state.position.shape[0], devices) if batched else None
+    if layout is not None:   # padded to a multiple of the devices here, placed before each chunk
+        state = layout.pad(state)
     params = scene.params() if params is None else params
     slots = _Capacity(scene, state, capacity, initial_capacity, max_capacity)
     state = resize_state(state, slots.window)
@@ -279,6 +288,8 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
     t_start = time.perf_counter()
     while done < n_steps:
         n = min(chunk_steps, n_steps - done)
+        if layout is not None:
+            state = layout.put(state)   # each device its members (a no-op once placed)
         exe = _executable(cfg, n, record, batched, (params, state, pairs), timings)
         t0 = time.perf_counter()
         new_state, new_pairs, rec = jax.block_until_ready(exe(params, state, pairs))
@@ -346,9 +357,12 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
     axis = 1 if batched else 0
     rec_all = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis), *records) if records else {}
     frame_all = _stack_frames(frames, state.capacity, batched)
+    if layout is not None:   # the padding members dropped
+        state, rec_all, frame_all = layout.unpad(state), layout.unpad(rec_all), layout.unpad(frame_all, axis=1)
     timings["host_s"] = max(time.perf_counter() - t_start - timings["compile_s"] - timings["run_s"], 0.0)
     result = SimulationResult(state=state, records=rec_all, frames=frame_all, n_steps=done, pairs=pairs,
-                              reallocations=reallocations, config=cfg, timings=timings)
+                              reallocations=reallocations, config=cfg, timings=timings,
+                              devices=1 if layout is None else layout.n_devices)
     if output is not None:
         write_result(output, result, summary=summary or {}, scene=scene)
     return result

@@ -51,6 +51,8 @@ def _default(options, name):
 _JSON_HELP = "print the summary as JSON (stdout holds nothing else)"
 _DTYPE_HELP = "floating-point precision of the simulation"
 _SEED_HELP = "random seed (orientations, breakage draws)"
+_DEVICES_HELP = ("shard the batch over the first N visible devices (default: all, at most one per member; "
+                 "results equal one device's bit for bit)")
 
 
 def _add_drop(sub):
@@ -75,6 +77,7 @@ def _add_drop(sub):
     p.add_argument("--dtype", choices=["float32", "float64"], default=_default(O, "dtype"), help=_DTYPE_HELP)
     p.add_argument("--orientations", type=_positive_int, default=_default(O, "orientations"),
                    help="random orientations (one vmapped batch)")
+    p.add_argument("--devices", type=_positive_int, default=None, metavar="N", help=_DEVICES_HELP)
     p.add_argument("--seed", type=int, default=_default(O, "seed"), help=_SEED_HELP)
     p.add_argument("--no-gravity", action="store_true", help="switch gravity off (-9.81 m/s^2 along z otherwise)")
     p.add_argument("--json", action="store_true", help=_JSON_HELP)
@@ -92,7 +95,7 @@ def _run_drop(args):
                        velocity=args.velocity, contact=args.contact, restitution=args.restitution,
                        stiffness=args.stiffness, friction=args.friction, rolling_friction=args.rolling_friction,
                        tension=not args.no_tension, dt=args.dt, dtype=args.dtype, orientations=args.orientations,
-                       seed=args.seed, gravity=not args.no_gravity)
+                       seed=args.seed, gravity=not args.no_gravity, devices=args.devices)
     return run_drop(opts, vtk=args.vtk)
 
 
@@ -126,6 +129,7 @@ def _add_impact25(sub):
     p.add_argument("--velocity", type=float, default=_default(O, "velocity"), help="impact velocity [m/s]")
     p.add_argument("--replicates", type=_positive_int, default=_default(O, "replicates"),
                    help="independent runs (one vmapped batch)")
+    p.add_argument("--devices", type=_positive_int, default=None, metavar="N", help=_DEVICES_HELP)
     p.add_argument("--model", default=_default(O, "model"),
                    help="breakage model JSON (none: the embedded illustrative example)")
     p.add_argument("--particles", type=_positive_int, default=_default(O, "n_particles"), help="number of particles")
@@ -158,7 +162,8 @@ def _run_impact25(args):
     out = run_impact(ImpactOptions(
         velocity=args.velocity, replicates=args.replicates, model=args.model, n_particles=args.particles,
         resolution=args.resolution, levels=args.levels, delay=args.delay, stiffness=args.stiffness, dt=args.dt,
-        dtype=args.dtype, seed=args.seed, explosion_offset=args.offset, capacity=args.capacity), vtk=args.vtk)
+        dtype=args.dtype, seed=args.seed, explosion_offset=args.offset, capacity=args.capacity,
+        devices=args.devices), vtk=args.vtk)
     from jaxbreak.cli.output import write_psd_outputs
 
     out.update(write_psd_outputs(out, png=args.png, csv=args.csv, title=f"impact25, v = {args.velocity:g} m/s"))

@@ -46,8 +46,12 @@ class DropOptions:
     seed: int = 0
     gravity: bool = True
     steps_per_contact: int = 1000
+    devices: int | None = None         # orientations sharded over this many devices (None: all visible)
 
     def __post_init__(self):
+        from jaxbreak.core.devices import check_devices
+
+        check_devices(self.devices)
         for name in ("diameter", "density", "velocity", "stiffness"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -166,7 +170,8 @@ def _initial_height(shape: ShapeTemplate, q: np.ndarray, gap: float) -> float:
 
 def run_drop(opts: DropOptions, *, shape: ShapeTemplate | None = None, return_records: bool = False,
              vtk: str | None = None):
-    """Run the drop test (``opts.orientations`` random orientations as one vmapped batch).
+    """Run the drop test (``opts.orientations`` random orientations as one vmapped batch,
+    sharded over ``opts.devices`` devices, :mod:`jaxbreak.core.devices`; ``summary["devices"]``).
 
     ``vtk``: folder for a ParaView time series of the particle (about 100 frames over the
     run; orientation r of several in ``vtk/replicate_<rrr>``)."""
@@ -185,17 +190,23 @@ def run_drop(opts: DropOptions, *, shape: ShapeTemplate | None = None, return_re
     batch = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
     import time
 
+    from jaxbreak.core.devices import batch_compiler_options, batch_sharding
+
+    layout = batch_sharding(n, opts.devices)
+
     fn = _batched_drop(scene.step_config(), n_steps, drop_record if vtk is None else drop_pose_record)
     params = scene.params()
     t0 = time.perf_counter()
-    exe = fn.lower(params, batch).compile()      # compile apart from the run, to report both
+    placed = layout.shard(batch)                 # padded to a multiple of the devices, each its members
+    exe = fn.lower(params, placed).compile(batch_compiler_options())   # compiled apart from the run
     t1 = time.perf_counter()
-    rec = jax.tree_util.tree_map(np.asarray, exe(params, batch))
+    rec = layout.unpad(jax.tree_util.tree_map(np.asarray, exe(params, placed)))
     t2 = time.perf_counter()
     compute_s = t2 - t0
     per = [_summarise(rec["cf"][i], rec["vz"][i], rec["contacts"][i], scene.dt, opts.velocity) for i in range(n)]
     summary = _drop_summary(opts, scene, shape, m, per, n_steps)
     summary["compute_s"] = compute_s   # compile + run of the batch
+    summary["devices"] = layout.n_devices
     summary.update(patterns_s=0.0, compile_s=t1 - t0, run_s=t2 - t1)
     if vtk is not None:
         from jaxbreak.io.geometry import scene_geometry

@@ -53,8 +53,12 @@ class ImpactOptions:
     velocity_factor: float | None = None
     surface_energy: float | None = None
     size_classes: tuple = DEFAULT_CLASSES
+    devices: int | None = None          # replicates sharded over this many devices (None: all visible)
 
     def __post_init__(self):
+        from jaxbreak.core.devices import check_devices
+
+        check_devices(self.devices)
         for name in ("velocity", "diameter", "density", "stiffness"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -135,7 +139,8 @@ def _grid(n, spacing):
 
 def run_impact(opts: ImpactOptions, *, library=None, return_states: bool = False, chunk_steps: int | None = None,
                vtk: str | None = None):
-    """Run the scene (all replicates as one vmapped run); returns the summary (and the
+    """Run the scene (all replicates as one vmapped run, sharded over ``opts.devices``
+    devices: :mod:`jaxbreak.core.devices`); returns the summary (and the
     final batched state and the records if asked).  ``vtk``: folder for a ParaView time
     series (a frame per chunk; replicate r of several in ``vtk/replicate_<rrr>``).
 
@@ -166,7 +171,8 @@ def run_impact(opts: ImpactOptions, *, library=None, return_states: bool = False
     capacity = "auto" if opts.capacity is None else int(opts.capacity)
     chunk = chunk_steps or max(n_steps // 4, 1)
     res = simulate(scene, batch, n_steps, chunk_steps=chunk, record=psd_record,
-                   capacity=capacity, initial_capacity=initial, sample_every=None if vtk is None else chunk)
+                   capacity=capacity, initial_capacity=initial, sample_every=None if vtk is None else chunk,
+                   devices=opts.devices)
     final, rec = res.state, res.records
     capacity = final.capacity
     cm = np.asarray(rec["class_mass"])[:, -1]          # (R, J) at the end
@@ -179,7 +185,7 @@ def run_impact(opts: ImpactOptions, *, library=None, return_states: bool = False
         "n_particles": n, "replicates": opts.replicates, "particle_mass_kg": parent.mass(opts.density),
         "dt_s": scene.dt, "steps": n_steps, "capacity": capacity, "initial_capacity": initial,
         "expected_fragments_per_particle": expected, "capacity_reallocations": res.reallocations,
-        "dtype": opts.dtype, "levels": opts.levels,
+        "dtype": opts.dtype, "levels": opts.levels, "devices": res.devices,
         "patterns_s": patterns_s, "pattern_cache": scene.pattern_cache, "compile_s": res.timings["compile_s"], "run_s": res.timings["run_s"],
         "breakage_delay_steps": opts.delay, "stiffness_N_per_m": opts.stiffness,
         "force_law": {"A": model.force_law_A, "b": model.force_law_b, "source": source},
