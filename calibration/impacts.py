@@ -149,7 +149,7 @@ def simulate_impacts(*, shapes=("uvsphere",), diameters=None, masses=None, veloc
                      stiffness: float = 1e6, restitution: float = 0.43,
                      friction: float = 0.839, resolution: int = 18, dtype: str = "float32",
                      seed: int = 0, gravity: bool = False,
-                     steps_per_contact: int = 1000) -> dict:
+                     steps_per_contact: int = 1000, devices: int | None = None) -> dict:
     """Drop tests of every shape x size x velocity with random orientations (paper §3.2).
 
     Args:
@@ -164,11 +164,14 @@ def simulate_impacts(*, shapes=("uvsphere",), diameters=None, masses=None, veloc
             friction >= 0; resolution: UV-sphere resolution; dtype: "float32"/"float64";
             seed: orientations' seed (shared by all sizes and velocities); gravity: include
             gravity (default off); steps_per_contact: time steps per contact duration.
+        devices: shard each batch of orientations over this many visible devices (None:
+            all; :mod:`jaxbreak.core.devices`); the impacts equal the one-device run bit
+            for bit.
 
     Returns:
         dict of (N,) numpy arrays: ``mass_kg``, ``velocity_m_s``,
         ``max_compressive_force_N`` (first-contact peaks), ``rebound_ratio``, ``shape``
-        (names) and ``orientation_index``.
+        (names) and ``orientation_index``; ``devices`` (an int): the most devices a batch used.
 
     Raises:
         ValueError: bad sizes, velocities or options (naming the parameter); an impact whose
@@ -185,7 +188,11 @@ def simulate_impacts(*, shapes=("uvsphere",), diameters=None, masses=None, veloc
     if isinstance(steps_per_contact, bool) or int(steps_per_contact) != steps_per_contact \
             or steps_per_contact < 20:
         raise ValueError(f"steps_per_contact must be an integer >= 20; got {steps_per_contact!r}")
+    from jaxbreak.core.devices import check_devices
+
+    check_devices(devices)
     sized = _sized_shapes(shapes, diameters, masses, density, resolution)
+    used = 1
     cols = {k: [] for k in ("mass_kg", "velocity_m_s", "max_compressive_force_N",
                             "rebound_ratio", "shape", "orientation_index")}
     for tmpl in sized:
@@ -197,8 +204,9 @@ def simulate_impacts(*, shapes=("uvsphere",), diameters=None, masses=None, veloc
                                resolution=int(resolution), velocity=v, restitution=restitution,
                                stiffness=stiffness, friction=friction, dtype=dtype,
                                orientations=n, seed=int(seed), gravity=bool(gravity),
-                               steps_per_contact=int(steps_per_contact))
+                               steps_per_contact=int(steps_per_contact), devices=devices)
             summary, rec = run_drop(opts, shape=tmpl, return_records=True)
+            used = max(used, summary["devices"])
             for i in range(n):
                 got = _first_contact(rec["cf"][i], rec["vz"][i], rec["contacts"][i], v)
                 if got is None:
@@ -214,6 +222,7 @@ def simulate_impacts(*, shapes=("uvsphere",), diameters=None, masses=None, veloc
            if k not in ("shape", "orientation_index")}
     out["shape"] = np.asarray(cols["shape"], dtype=object)
     out["orientation_index"] = np.asarray(cols["orientation_index"], dtype=np.int64)
+    out["devices"] = used
     return out
 
 
@@ -359,7 +368,7 @@ def calibrate_force_law_simulated(*, out=None, plot=None, b: float | None = None
         per_shape.append(row)
     summary = dict(res.summary)
     summary.update(input=data.source, input_sha256=data.sha256)
-    summary["simulation"] = {**settings, "shapes": per_shape,
+    summary["simulation"] = {**settings, "shapes": per_shape, "devices": imp["devices"],
                              "impacts_out": None if impacts_out is None else os.fspath(impacts_out)}
     if lib_info is not None:
         summary["simulation"]["fragments"] = lib_info
@@ -371,7 +380,7 @@ def calibrate_force_law_simulated(*, out=None, plot=None, b: float | None = None
 # --------------------------------------------------------------------------------------
 _CLI_DESTS = ("shape", "diameters", "masses", "velocities", "orientations", "density",
               "stiffness", "restitution", "friction", "resolution", "dtype", "seed",
-              "gravity", "steps_per_contact", "impacts_out", "fragments", "fragment_shapes")
+              "gravity", "steps_per_contact", "impacts_out", "fragments", "fragment_shapes", "devices")
 
 
 def add_simulate_arguments(parser) -> None:
@@ -400,6 +409,8 @@ def add_simulate_arguments(parser) -> None:
     g.add_argument("--gravity", action="store_true", default=None,
                    help="include gravity (off by default: it adds m g to the force)")
     g.add_argument("--steps-per-contact", type=int, metavar="N", help="(1000)")
+    g.add_argument("--devices", type=int, metavar="N",
+                   help="shard each batch of orientations over the first N visible devices (default: all)")
     g.add_argument("--impacts-out", metavar="CSV", help="write the simulated impacts here")
     g.add_argument("--fragments", metavar="LIB.h5",
                    help="simulate a few shapes of this pattern library (multiple breakage, "
@@ -444,7 +455,7 @@ def kwargs_from_args(args) -> dict:
         else:
             kw["masses"] = parse_floats(args.masses, "--masses")
     for d in ("orientations", "density", "stiffness", "restitution", "friction", "resolution",
-              "dtype", "seed", "steps_per_contact"):
+              "dtype", "seed", "steps_per_contact", "devices"):
         if getattr(args, d) is not None:
             kw[d] = getattr(args, d)
     if args.gravity:

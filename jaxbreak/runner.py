@@ -293,6 +293,8 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
         exe = _executable(cfg, n, record, batched, (params, state, pairs), timings)
         t0 = time.perf_counter()
         new_state, new_pairs, rec = jax.block_until_ready(exe(params, state, pairs))
+        if layout is not None:   # several processes: gathered on every host (else unchanged)
+            new_state, new_pairs, rec = layout.fetch((new_state, new_pairs, rec))
         timings["run_s"] = timings.get("run_s", 0.0) + time.perf_counter() - t0
         state_errors = _bits(new_state.errors)
         list_errors = 0 if new_pairs is None else _bits(new_pairs.nbrs.error)

@@ -106,10 +106,33 @@ class BatchSharding:
 
     def put(self, tree):
         """Place a padded batch: device d holds members ``d*R/D ... (d+1)*R/D - 1`` (a no-op
-        for leaves already placed so, and for one device)."""
+        for leaves already placed so, and for one device).  Over several processes
+        (``jax.distributed``) every process passes the same whole batch and places its own
+        devices' members."""
         if self.n_devices == 1:
             return tree
-        return jax.device_put(tree, self.sharding)
+        sharding = self.sharding
+        if sharding.is_fully_addressable:
+            return jax.device_put(tree, sharding)
+
+        def one(x):
+            if isinstance(x, jax.Array) and x.sharding == sharding:
+                return x
+            host = np.asarray(x)
+            return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])
+
+        return jax.tree_util.tree_map(one, tree)
+
+    def fetch(self, tree):
+        """The batch readable on this host: unchanged on one process; over several, every
+        leaf gathered from all processes into a numpy array (the runner checks error bits,
+        grows capacities and keeps records on the host between chunks)."""
+        if self.n_devices == 1 or self.sharding.is_fully_addressable:
+            return tree
+        from jax.experimental import multihost_utils
+
+        return jax.tree_util.tree_map(lambda x: np.asarray(multihost_utils.process_allgather(x, tiled=True))
+                                      if isinstance(x, jax.Array) and not x.is_fully_addressable else x, tree)
 
     def shard(self, tree):
         """:meth:`pad` then :meth:`put`."""

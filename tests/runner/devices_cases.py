@@ -72,6 +72,17 @@ def main(out):
                                             sorted(placed.addressable_shards, key=lambda s: s.device.id)]}
     info["few_members"] = batch_sharding(3).n_devices      # never more devices than members
 
+    # the simulated force-law calibration's drops (calibration.impacts): 6 orientations
+    from calibration.impacts import simulate_impacts
+
+    for d in (1, 4):
+        imp = simulate_impacts(shapes=["uvsphere"], diameters=[0.04], velocities=[3.0], orientations=6,
+                               resolution=4, steps_per_contact=40, devices=d)
+        info[f"calibration_{d}"] = {"devices": imp["devices"]}
+        arrays.update({f"calibration_{d}_{k}": np.asarray(imp[k], float)
+                       for k in ("mass_kg", "velocity_m_s", "max_compressive_force_N", "rebound_ratio")})
+        lap(f"calibration_{d}")
+
     # the command line: --devices and the JSON's "devices"
     for d in ("4", None):
         buf = io.StringIO()

@@ -75,6 +75,15 @@ def test_drop_orientations_not_a_multiple_identical_and_padded(cases):
 
 
 @pytest.mark.slow
+def test_simulated_force_law_impacts_identical(cases):
+    arrays, info = cases
+    keys = _same(arrays, "calibration_4_", "calibration_1_")
+    assert "max_compressive_force_N" in keys and arrays["calibration_4_max_compressive_force_N"].shape == (6,)
+    assert len(set(arrays["calibration_1_max_compressive_force_N"].tolist())) == 6   # 6 different members
+    assert info["calibration_1"]["devices"] == 1 and info["calibration_4"]["devices"] == 4
+
+
+@pytest.mark.slow
 def test_cli_devices_option_and_json(cases):
     _, info = cases
     for key in ("cli_4", "cli_None"):   # --devices 4, and all visible devices by default
@@ -109,3 +118,45 @@ def test_cli_devices_usage_error():
     with pytest.raises(SystemExit) as e:
         main(["impact25", "--devices", "0"])
     assert e.value.code == 2
+
+
+def test_calibrate_devices_option():
+    import argparse
+
+    from calibration.impacts import add_simulate_arguments, kwargs_from_args, simulate_impacts
+
+    parser = argparse.ArgumentParser()
+    parser.add_argument("data", nargs="?")
+    add_simulate_arguments(parser)
+    args = parser.parse_args(["--simulate", "--velocities", "2", "--diameters", "0.04", "--devices", "2"])
+    assert kwargs_from_args(args)["devices"] == 2
+    with pytest.raises(ValueError, match="--devices is an option of --simulate"):
+        kwargs_from_args(parser.parse_args(["--devices", "2"]))
+    with pytest.raises(ValueError, match="devices"):
+        simulate_impacts(shapes=["sphere"], diameters=[0.04], velocities=[2.0], devices=0)
+
+
+@pytest.mark.slow
+def test_two_processes_on_one_machine(cases, tmp_path):
+    """jax.distributed with two CPU processes (2 devices each, gloo collectives): the drop
+    batch spans both processes' devices, and both get the one-device records bit for bit."""
+    import socket
+
+    arrays, _ = cases
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    env.pop("XLA_FLAGS", None)
+    procs = [subprocess.Popen([sys.executable, str(HERE / "devices_multihost.py"), str(i), str(port), str(tmp_path)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env) for i in range(2)]
+    outs = [p.communicate(timeout=600) for p in procs]
+    for p, (_, err) in zip(procs, outs):
+        assert p.returncode == 0, err[-3000:]
+    for i in range(2):
+        info = json.loads((tmp_path / f"process_{i}.json").read_text())
+        assert info == {"process_count": 2, "devices": 4, "local_devices": 2, "used": 4}
+        with np.load(tmp_path / f"process_{i}.npz") as z:
+            assert sorted(z) == sorted(k[len("drop_1_"):] for k in arrays if k.startswith("drop_1_"))
+            for k in z:
+                np.testing.assert_array_equal(z[k], arrays["drop_1_" + k], err_msg=k, strict=True)
