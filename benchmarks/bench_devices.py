@@ -62,7 +62,8 @@ def main():
              f"({rows[0]['steps']} steps, final capacity {rows[0]['capacity']} slots, "
              f"{rows[0]['events']} breakage events in all), one vmapped batch sharded over D forced host devices "
              f"(`XLA_FLAGS=--xla_force_host_platform_device_count={max(counts)}`, one process); run time = median "
-             f"of {args.repeats} runs after a compiling one (compile excluded).  Machine: {machine()}.",
+             f"of {args.repeats} runs after a compiling one (compile excluded).  Machine: {machine()}; "
+             f"load average at the end {os.getloadavg()[0]:.1f} (other work on the machine slows every row).",
              "", "| devices D | replicates per device | run s | speed-up | efficiency | compile s | PSD = D 1 bit for bit |",
              "| --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
