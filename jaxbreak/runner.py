@@ -22,7 +22,7 @@ import numpy as np
 
 from jaxbreak.broadphase.contact_lists import (allocate_pairs, overflowed, reallocate_pairs, resize_pairs,
                                               wall_capacity_for)
-from jaxbreak.core.devices import batch_compiler_options, batch_sharding
+from jaxbreak.core.devices import batch_compiler_options, batch_sharding, check_devices
 from jaxbreak.core.errors import NONFINITE, ErrorCode, describe_errors
 from jaxbreak.core.validation import resolve_capacity
 from jaxbreak.io.results import write_result
@@ -229,6 +229,7 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
     if batched and scene.effects.particle_contact:
         raise ValueError("replicates (a batched state) are run without particle contacts; run scenes with "
                          "particle contacts one state at a time")
+    check_devices(devices)   # one state: nothing to shard
     layout = batch_sharding(state.position.shape[0], devices) if batched else None
     if layout is not None:   # padded to a multiple of the devices here, placed before each chunk
         state = layout.pad(state)
