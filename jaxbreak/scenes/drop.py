@@ -55,6 +55,7 @@ class DropOptions:
     angle: float | None = None                 # incidence from the normal [deg], [0, 90)
     tangential_velocity: float | None = None   # v_t along +x [m/s] (v_n = velocity)
     spin: float | None = None                  # ω about +y [rad/s]
+    devices: int | None = None         # orientations sharded over this many devices (None: all visible)
 
     @property
     def oblique(self) -> bool:
@@ -75,7 +76,10 @@ class DropOptions:
         return -self.impact_velocity[2]
 
     def __post_init__(self):
+        from jaxbreak.core.devices import check_devices
         from jaxbreak.core.validation import finite_number
+
+        check_devices(self.devices)
 
         if self.angle is not None:
             a = finite_number(self.angle, "angle")
@@ -211,7 +215,8 @@ def _initial_height(shape: ShapeTemplate, q: np.ndarray, gap: float) -> float:
 
 def run_drop(opts: DropOptions, *, shape: ShapeTemplate | None = None, return_records: bool = False,
              vtk: str | None = None):
-    """Run the drop test (``opts.orientations`` random orientations as one vmapped batch).
+    """Run the drop test (``opts.orientations`` random orientations as one vmapped batch,
+    sharded over ``opts.devices`` devices, :mod:`jaxbreak.core.devices`; ``summary["devices"]``).
 
     ``vtk``: folder for a ParaView time series of the particle (about 100 frames over the
     run; orientation r of several in ``vtk/replicate_<rrr>``)."""
@@ -232,6 +237,10 @@ def run_drop(opts: DropOptions, *, shape: ShapeTemplate | None = None, return_re
     batch = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
     import time
 
+    from jaxbreak.core.devices import batch_compiler_options, batch_sharding
+
+    layout = batch_sharding(n, opts.devices)
+
     record = drop_pose_record if vtk is not None else drop_oblique_record if opts.oblique else drop_record
     fn = _batched_drop(scene.step_config(), n_steps, record)
     params = scene.params()
@@ -239,9 +248,10 @@ def run_drop(opts: DropOptions, *, shape: ShapeTemplate | None = None, return_re
 
     note(f"compiling the drop test ({n} orientation{'s' if n > 1 else ''} vmapped, {n_steps} steps) ...")
     t0 = time.perf_counter()
-    exe = fn.lower(params, batch).compile()      # compile apart from the run, to report both
+    placed = layout.shard(batch)                 # padded to a multiple of the devices, each its members
+    exe = fn.lower(params, placed).compile(batch_compiler_options())   # compiled apart from the run
     t1 = time.perf_counter()
-    rec = jax.tree_util.tree_map(np.asarray, exe(params, batch))
+    rec = layout.unpad(jax.tree_util.tree_map(np.asarray, layout.fetch(exe(params, placed))))
     t2 = time.perf_counter()
     compute_s = t2 - t0
     per = [_summarise(rec["cf"][i], rec["vz"][i], rec["contacts"][i], scene.dt, opts.normal_velocity)
@@ -250,6 +260,7 @@ def run_drop(opts: DropOptions, *, shape: ShapeTemplate | None = None, return_re
     if opts.oblique and vtk is None:
         summary.update(_oblique_summary(opts, shape, rec, n))
     summary["compute_s"] = compute_s   # compile + run of the batch
+    summary["devices"] = layout.n_devices
     summary.update(patterns_s=0.0, compile_s=t1 - t0, run_s=t2 - t1)
     if vtk is not None:
         from jaxbreak.io.geometry import scene_geometry
