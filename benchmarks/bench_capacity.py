@@ -48,8 +48,8 @@ def _impact_state(scene, n, capacity, velocity=10.0, seed=0):
                             orientation=random_orientations(n, seed), seed=seed)
 
 
-def per_step(cfg, params, state, steps=50):
-    fn = lambda: run_steps(cfg, params, state, steps, record=default_record)
+def per_step(cfg, params, state, steps=50, pairs=None):
+    fn = lambda: run_steps(cfg, params, state, steps, record=default_record, pairs=pairs)
     first, med = median_time(fn, repeats=3)
     return med / steps
 
@@ -131,7 +131,7 @@ def part_d(n=40, steps=800):
                                                    Forces.zeros(s))[0].force, params, st, pairs),
         "pairs by size class": timed(pairs_only(cfg), params, st, pairs),
         "pairs, one padded table": timed(pairs_only(padded), params, st, pairs),
-        "whole step (run_steps, 20 steps)": per_step(cfg, params, st, steps=20) * 1e3,
+        "whole step (run_steps, 20 steps)": per_step(cfg, params, st, steps=20, pairs=pairs) * 1e3,
     }
     rebuilds = int(st.step) and float(pairs.nbrs.build_count) / float(st.step)
     return {"alive": int(st.alive.sum()), "capacity": st.capacity, "events": int(st.breakage_events),
@@ -242,8 +242,7 @@ def main():
         f"**(d) A breaking charge** — the shatter test with 40 particles, 800 steps after the first impact "
         f"({d['alive']} alive, {d['events']} breakage events, {d['capacity']} slots, neighbour-list width "
         f"{d['neighbors_K']}, {d['active_pairs']} pairs with overlapping bounding spheres; pair size classes "
-        f"(V, F) {d['pair_buckets']} with capacities {d['pair_capacity']}; a list rebuild every "
-        f"{1 / max(d['rebuilds_per_step'], 1e-9):.0f} steps on average). Cost of each stage (ms, median):",
+        f"(V, F) {d['pair_buckets']} with capacities {d['pair_capacity']}). Cost of each stage (ms, median):",
         "",
         "| stage | ms |",
         "| --- | --- |",
