@@ -22,7 +22,7 @@ import tempfile
 import time
 
 __all__ = ["atomic_path", "write_bytes_atomic", "output_folder", "check_output", "check_outputs",
-           "OutputError", "TMP_MARK", "atomic_hdf5"]
+           "OutputError", "TMP_MARK", "atomic_hdf5", "save_png"]
 
 TMP_MARK = ".jaxbreak-tmp"
 _STALE_AGE_S = 24 * 3600.0          # a temporary file this old is stale whoever made it
@@ -248,3 +248,16 @@ def write_bytes_atomic(path, data: bytes) -> None:
         with open(tmp, "wb") as fh:
             fh.write(data)
             fh.flush()
+
+
+def save_png(fig, path, *, dpi=None) -> str:
+    """Write a matplotlib figure to ``path`` as PNG atomically (see :func:`atomic_path`) and
+    close it, also on failure; returns the path."""
+    import matplotlib.pyplot as plt
+
+    try:
+        with atomic_path(path, ".png") as tmp:
+            fig.savefig(tmp, format="png", dpi=dpi)
+    finally:
+        plt.close(fig)
+    return os.fspath(path)

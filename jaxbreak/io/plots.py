@@ -1,12 +1,11 @@
 """Pictures, written atomically: particle snapshots and the pattern library (paper Fig. 2)."""
 from __future__ import annotations
 
-import os
 
 import numpy as np
 
 from jaxbreak.breakage.library import PatternLibrary
-from jaxbreak.core.files import atomic_path
+from jaxbreak.core.files import save_png
 from jaxbreak.core.validation import finite_number as _finite
 
 __all__ = ["snapshot_png", "snapshot3d_png", "snapshot3d_polygons", "plot_library"]
@@ -31,9 +30,7 @@ def snapshot_png(path: str, position, mass, alive, *, radius=None, title: str = 
     ax.set_xlabel("xyz"[view[0]] + " [m]")
     ax.set_ylabel("xyz"[view[1]] + " [m]")
     ax.set_title(title)
-    with atomic_path(path, ".png") as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
+    save_png(fig, path)
 
 
 def _sphere_mesh(radius: float, n_lon: int = 10, n_lat: int = 6):
@@ -178,12 +175,7 @@ def snapshot3d_png(path: str, geometry, position, orientation, shape_id, alive, 
         ax.legend(handles=[Patch(color=cmap(g % 10), label=str(d["labels"][g])) for g in used],
                   title="size class" if geometry.class_names else "shape", loc="upper left", fontsize=8)
     ax.set_title(title)
-    try:
-        with atomic_path(path, ".png") as tmp:
-            fig.savefig(tmp, format="png", dpi=dpi)
-    finally:
-        plt.close(fig)
-    return os.fspath(path)
+    return save_png(fig, path, dpi=dpi)
 
 
 def plot_library(library: PatternLibrary, path, *, shape=0, explode: float | None = None,
@@ -247,9 +239,4 @@ def plot_library(library: PatternLibrary, path, *, shape=0, explode: float | Non
         ax = fig.add_subplot(1, 1 + len(pats), 2 + n, projection="3d")
         draw(ax, solids, f"{library.size_classes[p.class_index]} mm\n{p.n_fragments} fragments ({p.kind})")
     fig.subplots_adjust(left=0.0, right=1.0, bottom=0.0, top=0.86, wspace=0.0)
-    try:
-        with atomic_path(path, ".png") as tmp:
-            fig.savefig(tmp, format="png", dpi=dpi)
-    finally:
-        plt.close(fig)
-    return os.fspath(path)
+    return save_png(fig, path, dpi=dpi)

@@ -8,7 +8,7 @@ import os
 
 import numpy as np
 
-from jaxbreak.core.files import atomic_path
+from jaxbreak.core.files import atomic_path, save_png
 
 __all__ = ["psd_from_summary", "write_psd_csv", "psd_png"]
 
@@ -84,9 +84,4 @@ def psd_png(path, psd: dict, *, title: str = "") -> str:
     ax.set_title(title)
     ax.legend()
     fig.tight_layout()
-    try:
-        with atomic_path(path, ".png") as tmp:
-            fig.savefig(tmp, format="png")
-    finally:
-        plt.close(fig)
-    return os.fspath(path)
+    return save_png(fig, path)
