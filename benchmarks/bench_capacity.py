@@ -134,7 +134,8 @@ def part_d(n=40, steps=800):
         "whole step (run_steps, 20 steps)": per_step(cfg, params, st, steps=20, pairs=pairs) * 1e3,
     }
     rebuilds = int(st.step) and float(pairs.nbrs.build_count) / float(st.step)
-    return {"alive": int(st.alive.sum()), "capacity": st.capacity, "events": int(st.breakage_events),
+    return {"n": n, "steps": steps, "alive": int(st.alive.sum()), "capacity": st.capacity,
+            "events": int(st.breakage_events), "compiles": res.timings.get("compiles"),
             "neighbors_K": int(pairs.nbrs.idx.shape[1]), "active_pairs": int(pairs.max_active),
             "pair_buckets": [list(b) for b in cfg.pair_buckets], "pair_capacity": list(cfg.pair_capacity),
             "rebuilds_per_step": rebuilds, "stages_ms": stages, "timings": res.timings,
@@ -186,7 +187,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--skip-e2e", action="store_true")
     ap.add_argument("--shatter-timeout", type=float, default=900)
-    ap.add_argument("--parts", default="a,b,c,d",
+    ap.add_argument("--parts", default="a,b,c,d,e",
                     help="parts to run (others are kept from benchmarks/capacity_results.json); c may be "
                          "limited to commands: c:shatter")
     args = ap.parse_args()
@@ -206,6 +207,7 @@ def main():
     a = run("a", part_a)
     b = run("b", part_b)
     d = run("d", part_d)
+    e = run("e", lambda: part_d(n=160, steps=1500))   # the default charge, 5 000 fragments alive
     only = [p.split(":", 1)[1] for p in parts if p.startswith("c:")]
     c_prev = {tuple(k.rsplit(" (", 1)[0:1]) + (k.rsplit(" (", 1)[1].rstrip(")"),): v
               for k, v in (prev.get("c") or {}).items()}
@@ -216,7 +218,7 @@ def main():
         c = dict(c_prev) if only else {}
         c.update(part_c(args.shatter_timeout, only or None))
     with open(path, "w") as fh:
-        json.dump({"machine": machine(), "a": a, "b": b, "d": d, "c": {f"{k[0]} ({k[1]})": v for k, v in c.items()}}, fh,
+        json.dump({"machine": machine(), "a": a, "b": b, "d": d, "e": e, "c": {f"{k[0]} ({k[1]})": v for k, v in c.items()}}, fh,
                   indent=1, default=str)
     base = a[0][1]
     lines = [
@@ -238,18 +240,23 @@ def main():
         f"padded to the parent **{b['padded_ms']:.2f} ms** ({b['padded_ms'] / b['bucketed_ms']:.1f}x).",
         "",
     ]
-    lines += [] if d is None else [
-        f"**(d) A breaking charge** — the shatter test with 40 particles, 800 steps after the first impact "
-        f"({d['alive']} alive, {d['events']} breakage events, {d['capacity']} slots, neighbour-list width "
-        f"{d['neighbors_K']}, {d['active_pairs']} pairs with overlapping bounding spheres; pair size classes "
-        f"(V, F) {d['pair_buckets']} with capacities {d['pair_capacity']}). Cost of each stage (ms, median):",
-        "",
-        "| stage | ms |",
-        "| --- | --- |",
-    ]
-    lines += [] if d is None else [f"| {k} | {v:.2f} |" for k, v in d["stages_ms"].items()]
-    lines += [] if d is None else ["", f"Pairs by size class against one padded table: "
-              f"{d['stages_ms']['pairs, one padded table'] / d['stages_ms']['pairs by size class']:.1f}x faster.", ""]
+    for label, x in (("d", d), ("e", e)):
+        if x is None:
+            continue
+        lines += [
+            f"**({label}) A breaking charge** — the shatter test with {x.get('n', 40)} particles, "
+            f"{x.get('steps', 800)} steps after the first impact ({x['alive']} alive, {x['events']} breakage events, "
+            f"{x['capacity']} slots, neighbour-list width {x['neighbors_K']}, {x['active_pairs']} pairs with overlapping "
+            f"bounding spheres; pair size classes (V, F) {x['pair_buckets']} with capacities {x['pair_capacity']}; "
+            f"getting there: compile {x['timings']['compile_s']:.0f} s in {x.get('compiles', '?')} compiles, run "
+            f"{x['timings']['run_s']:.0f} s with {x['reallocations']} re-runs). Cost of each stage (ms, median):",
+            "",
+            "| stage | ms |",
+            "| --- | --- |",
+        ]
+        lines += [f"| {k} | {v:.2f} |" for k, v in x["stages_ms"].items()]
+        lines += ["", f"Pairs by size class against one padded table: "
+                  f"{x['stages_ms']['pairs, one padded table'] / x['stages_ms']['pairs by size class']:.1f}x faster.", ""]
     if c:
         lines += ["**(c) End to end** (wall seconds of the command, cold = empty pattern and XLA caches):", "",
                   "| command | cache | wall s | patterns s | compile s | run s | slots (first → final) | events |",

@@ -45,7 +45,7 @@ class SimulationResult:
 
     ``timings``: wall seconds spent compiling chunks (``compile_s``), running them
     (``run_s``, re-runs after a re-allocation included) and on the host between them
-    (``host_s``: checks, re-allocation, frames).
+    (``host_s``: checks, re-allocation, frames), and the number of ``compiles``.
     ``config`` is the step configuration the run ended with (capacities grown by
     re-allocation included) and ``pairs`` the final pair state: pass both to
     :func:`run_steps` to continue without re-sizing.
@@ -128,6 +128,7 @@ def _executable(cfg, n, record, batched, args, timings):
         options = batch_compiler_options() if batched else None   # member results independent of R
         exe = _compiled_chunk(cfg, n, record, batched).lower(*args).compile(options)
         timings["compile_s"] = timings.get("compile_s", 0.0) + time.perf_counter() - t0
+        timings["compiles"] = timings.get("compiles", 0) + 1
         while len(_EXECUTABLES) >= _MAX_EXECUTABLES:
             _EXECUTABLES.popitem(last=False)
         _EXECUTABLES[key] = exe
@@ -189,7 +190,8 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
              wall_capacity: int | str | None = "auto", active_capacity: int | str | None = "auto",
              capacity: int | str | None = "auto", initial_capacity: int | None = None,
              max_capacity: int = MAX_CAPACITY, frame_every: int | None = None,
-             devices: int | None = None) -> SimulationResult:
+             devices: int | None = None, checkpoint: str | None = None, checkpoint_every: float = 600.0,
+             restart: str | None = None) -> SimulationResult:
     """Run ``n_steps`` steps of ``scene`` from ``state`` (one state, or replicates stacked
     on a leading axis: then one vmapped run, without particle contacts).
 
@@ -236,6 +238,13 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
       devices: replicates only: shard the batch axis over the first this many visible
         devices (None: all, at most one per replicate; :mod:`jaxbreak.core.devices`); the
         results equal the one-device run bit for bit.  ``result.devices`` says how many.
+      checkpoint: a file to write the run's whole carry to (:mod:`jaxbreak.io.checkpoint`:
+        particles, springs, lists, keys, counters, capacities, records and frames so far),
+        atomically, after a chunk once ``checkpoint_every`` wall seconds have passed since
+        the last one (0: after every chunk), and at the end.
+      restart: continue from such a file, written by the same call (same scene, state,
+        ``n_steps`` and chunking; else ``ValueError``): the result is bitwise the one of
+        the uninterrupted run.
     """
     if int(n_steps) != n_steps or n_steps < 0:
         raise ValueError(f"n_steps must be a non-negative integer, got {n_steps!r}")
@@ -308,7 +317,30 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
     done = 0
     k = 0
     reallocations = 0
-    timings = {"compile_s": 0.0, "run_s": 0.0}
+    timings = {"compile_s": 0.0, "run_s": 0.0, "compiles": 0}
+    fingerprint = None
+    if checkpoint is not None or restart is not None:
+        from jaxbreak.io.checkpoint import read_checkpoint, run_fingerprint, write_checkpoint
+
+        if not (isinstance(checkpoint_every, (int, float)) and math.isfinite(checkpoint_every)
+                and checkpoint_every >= 0):
+            raise ValueError(f"checkpoint_every must be a non-negative number of seconds, got {checkpoint_every!r}")
+        # the run as called (before any growth) and its initial state identify it
+        fingerprint = run_fingerprint(cfg, (params, state), n_steps=n_steps,
+                                      chunking=(chunk_steps, frame_every, sample_every, getattr(record, "__name__", "")))
+    if restart is not None:
+        carry = read_checkpoint(restart, fingerprint=fingerprint)
+        to_device = lambda tree: jax.tree_util.tree_map(jax.numpy.asarray, tree)
+        state, pairs, cfg = to_device(carry["state"]), to_device(carry["pairs"]), carry["cfg"]
+        records, frames, done, k = carry["records"], carry["frames"], carry["done"], carry["k"]
+        reallocations, slots.window = carry["reallocations"], carry["window"]
+        bar.update(done)
+    last_checkpoint = time.perf_counter()
+
+    def save_checkpoint():
+        write_checkpoint(checkpoint, fingerprint=fingerprint, state=state, pairs=pairs, cfg=cfg, records=records,
+                         frames=frames, done=done, k=k, reallocations=reallocations, window=slots.window)
+
     t_start = time.perf_counter()
     while done < n_steps:
         n = min(chunk_steps if frame_every is None else interval[starts.index(done % frame_every)], n_steps - done)
@@ -332,24 +364,28 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
             frames.append(_frame(state))
             break
         new_bits = state_errors & ~_bits(state.errors)
+        # Every list that overflowed is grown before ONE re-run of the chunk (a breaking
+        # charge overflows walls, neighbours and pair classes together: one compile, not three).
+        # Nothing is lost silently: the chunk runs again from its start.
+        grew = False
         if (new_bits & ErrorCode.WALL_OVERFLOW) and cfg.wall_capacity is not None:
-            # Re-run the chunk with a larger wall-contact capacity: nothing is lost silently.
-            # At least twice as large, and enough for the entries near a plane at the chunk's
-            # end (fragments on a plate): one re-run (and one compile) instead of many.
-            cfg = dataclasses.replace(cfg, wall_capacity=_grown_wall_capacity(cfg.wall_capacity,
-                                                                              auto_wall_capacity(new_state)))
-            reallocations += 1
-            continue
-        if pairs is not None and bool(overflowed(new_pairs)):
-            # Re-run the chunk with a larger list: a missed contact is never silent.
-            pairs = reallocate_pairs(scene, params, state, new_pairs, start=pairs, end_state=new_state)
-            reallocations += 1
-            continue
+            # at least twice as large, and enough for the entries near a plane at the chunk's
+            # end (fragments on a plate)
+            cfg = dataclasses.replace(cfg, wall_capacity=_grown_capacity(cfg.wall_capacity,
+                                                                         auto_wall_capacity(new_state)))
+            grew = True
         if (new_bits & ErrorCode.PAIR_BUCKET_OVERFLOW) and cfg.pair_capacity is not None:
-            # a size class had more active pairs than its capacity: size every class for the
-            # chunk's end (fragments appearing), at least doubling the one that overflowed
-            cfg = dataclasses.replace(cfg, pair_capacity=_grown_wall_capacity(
-                cfg.pair_capacity, pair_capacity_for(cfg, params, new_state, new_pairs)))
+            # a size class had more active pairs than its capacity: size every class for 1.5 x
+            # the chunk's end (fragments keep appearing; a re-run costs a compile and a chunk),
+            # at least doubling the one that overflowed
+            cfg = dataclasses.replace(cfg, pair_capacity=_grown_capacity(
+                cfg.pair_capacity, pair_capacity_for(cfg, params, new_state, new_pairs, multiplier=1.5)))
+            grew = True
+        if pairs is not None and bool(overflowed(new_pairs)):
+            # a larger neighbour list (from the chunk's start, sized for its end as well)
+            pairs = reallocate_pairs(scene, params, state, new_pairs, start=pairs, end_state=new_state)
+            grew = True
+        if grew:
             reallocations += 1
             continue
         if (new_bits & ErrorCode.SLOT_OVERFLOW) and slots.growing:
@@ -383,6 +419,9 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
             frames.append(_frame(state))
         if errors and throw:
             fail(f"step {int(np.max(state.step))}: {describe_errors(errors)}")
+        if checkpoint is not None and (time.perf_counter() - last_checkpoint >= checkpoint_every or done == n_steps):
+            save_checkpoint()
+            last_checkpoint = time.perf_counter()
     bar.close()
     if slots.fixed and slots.growing:
         state = resize_state(state, slots.storage)
@@ -411,9 +450,10 @@ def chunk_lengths(frame_every: int, chunk_steps: int) -> list:
     return [q + 1] * r + [q] * (m - r)
 
 
-def _grown_wall_capacity(old, estimate):
-    """After WALL_OVERFLOW: at least the entries near a plane at the chunk's end, and twice
-    the old capacity where that does not grow it (per vertex bucket for tuples)."""
+def _grown_capacity(old, estimate):
+    """A capacity after its overflow (wall entries, pair classes): at least the estimate
+    measured at the chunk's end, and twice the old one where that does not grow it (per
+    bucket or class for tuples)."""
     if not isinstance(old, tuple):
         return max(2 * old, estimate or 0)
     new = tuple(max(o, e) for o, e in zip(old, estimate))

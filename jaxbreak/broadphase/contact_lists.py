@@ -22,9 +22,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxbreak.broadphase import neighbors as nb
+from jaxbreak.core import quaternion as quat
 from jaxbreak.core.compaction import compact_mask, pad_row
 from jaxbreak.core.errors import ErrorCode
 from jaxbreak.core.validation import resolve_capacity
+from jaxbreak.physics.pair_geometry import centre_line_separated
 from jaxbreak.physics.planes import plane_reach
 
 __all__ = ["PairState", "allocate_pairs", "reallocate_pairs", "overflowed", "broad_phase", "pair_entries",
@@ -256,21 +258,32 @@ def wall_capacity_for(cfg, params, state, *, multiplier: float = 1.5, bucket: in
 def pair_capacity_for(cfg, params, state, pstate: PairState, *, multiplier: float = 1.25) -> tuple | None:
     """Host: the capacities of the polyhedron-pair size classes (``cfg.pair_buckets``) for
     ``state`` and its list: per class, the larger of N/16 (N alive particles; spare slots
-    change nothing), 8 and ``multiplier`` x its pairs whose bounding spheres overlap now, in
-    a size bucket (few distinct compiled steps).  None without pair classes.  The step
+    change nothing), 8 and ``multiplier`` x its pairs whose bounding spheres overlap now and
+    that their centre line does not separate (what the step evaluates), in a size bucket (few distinct compiled steps).  None without pair classes.  The step
     raises ``PAIR_BUCKET_OVERFLOW`` when a class has more; the runner grows and re-runs."""
     if cfg.pair_buckets is None or pstate is None:
         return None
     from jaxbreak.world.state import capacity_bucket
 
+    if state.position.ndim == 3:   # replicates: one capacity for the batch (the largest)
+        members = [pair_capacity_for(cfg, params, jax.tree_util.tree_map(lambda x: x[r], state),
+                                     jax.tree_util.tree_map(lambda x: x[r], pstate), multiplier=multiplier)
+                   for r in range(state.position.shape[0])]
+        return tuple(max(c) for c in zip(*members))
     shapes = params.shapes
     idx = pstate.nbrs.idx
     sid = state.shape_id
     sid_j = pad_row(sid)[idx]
     over = _bounding_overlap(idx, state.position, shapes.radius[sid], state.alive)
     over = over & ~shapes.is_sphere[sid][:, None] & ~shapes.is_sphere[sid_j]
-    cls = jnp.maximum(shapes.pair_bucket[sid][:, None], shapes.pair_bucket[sid_j])
-    counts = np.bincount(np.asarray(cls)[np.asarray(over)], minlength=len(cfg.pair_buckets))
+    # as the step does: pairs separated along their centre line are not evaluated
+    rows, cols = np.nonzero(np.asarray(over))
+    i, j = jnp.asarray(rows, jnp.int32), idx[rows, cols]
+    rot = quat.to_matrix(state.orientation)
+    sep = np.asarray(centre_line_separated(shapes.features["support_bound"], sid[i], sid[j], rot[i], rot[j],
+                                           state.position[i], state.position[j]))
+    cls = np.asarray(jnp.maximum(shapes.pair_bucket[sid[i]], shapes.pair_bucket[sid[j]]))
+    counts = np.bincount(cls[~sep], minlength=len(cfg.pair_buckets))
     n_live = int(jnp.sum(state.alive))
     # four steps per octave: a class's pairs cost V_b F_b each, more than a rare re-compile
     return tuple(capacity_bucket(max(math.ceil(multiplier * int(c)), math.ceil(n_live / 16), 8), minimum=8, steps=4)

@@ -326,9 +326,16 @@ def _compact(cand, mask, k, sentinel):
     return out.reshape(b, k), jnp.sum(m, axis=1)
 
 
-def _map_rows(cfg: NeighborConfig, row_fn, finish_fn, c):
+def _map_rows(cfg: NeighborConfig, row_fn, finish_fn, c, live):
     """Apply ``row_fn`` (one row -> candidates) vectorised over a chunk of rows and
-    ``finish_fn`` (chunk -> outputs) to its result, chunk by chunk over all ``c`` rows."""
+    ``finish_fn`` (chunk -> outputs) to its result, chunk by chunk over the rows.
+
+    Rows are taken live ones first and only as many chunks as hold live rows are
+    evaluated (a ``fori_loop`` with a traced trip count), so a build costs what the live
+    particles cost, not the capacity: a breaking charge keeps its slot window sized for the
+    fragments to come.  A dead row's output is the one ``row_fn`` gives for any dead row
+    (nothing found), so the result is the same as evaluating every row.
+    """
 
     def chunk(rows):
         return finish_fn(jax.vmap(row_fn)(rows))
@@ -337,9 +344,18 @@ def _map_rows(cfg: NeighborConfig, row_fn, finish_fn, c):
     if b >= c:
         return chunk(jnp.arange(c, dtype=jnp.int32))
     n = -(-c // b)
-    rows = jnp.minimum(jnp.arange(n * b, dtype=jnp.int32), c - 1).reshape(n, b)
-    out = lax.map(chunk, rows)
-    return jax.tree_util.tree_map(lambda x: x.reshape((n * b,) + x.shape[2:])[:c], out)
+    # live rows first (stable); the padding repeats the last row (dead whenever one is)
+    order = jnp.argsort(~live, stable=True).astype(jnp.int32)
+    order = jnp.concatenate([order, jnp.full((n * b - c,), order[-1], jnp.int32)])
+    dead = chunk(order[-1:])   # the output of a row with nothing found (if any row is dead)
+    init = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (c,) + x.shape[1:]), dead)
+    n_live = jnp.sum(live.astype(jnp.int32))
+
+    def body(k, acc):
+        rows = lax.dynamic_slice_in_dim(order, k * b, b)
+        return jax.tree_util.tree_map(lambda a, o: a.at[rows].set(o), acc, chunk(rows))
+
+    return lax.fori_loop(0, (n_live + b - 1) // b, body, init)
 
 
 def _sanitize(positions, radii, alive):
@@ -357,7 +373,6 @@ def _sanitize(positions, radii, alive):
 def _cell_grid(cfg: NeighborConfig, pos, rad, live):
     """Hash live particles into cells and sort them.  Returns per-particle cell coords,
     the sort order, the segment start table and error bits."""
-    c = cfg.capacity
     dt = pos.dtype
     nx, ny, nz = cfg.grid_shape
     ncell = nx * ny * nz
@@ -442,8 +457,8 @@ def _build_cell(cfg: NeighborConfig, pos, rad, live, count_only=False):
         return idx, n, seg_over
 
     if count_only:
-        return _map_rows(cfg, row, finish, c)
-    idx, counts, seg_over = _map_rows(cfg, row, finish, c)
+        return _map_rows(cfg, row, finish, c, live)
+    idx, counts, seg_over = _map_rows(cfg, row, finish, c, live)
     err = err | jnp.where(jnp.any(seg_over), CELL_OVERFLOW, 0).astype(jnp.int32)
     return idx, counts, err
 
@@ -465,8 +480,8 @@ def _build_dense(cfg: NeighborConfig, pos, rad, live, count_only=False):
         return _compact(jnp.broadcast_to(js, m.shape), m, k, c)
 
     if count_only:
-        return _map_rows(cfg, row, finish, c)
-    idx, counts = _map_rows(cfg, row, finish, c)
+        return _map_rows(cfg, row, finish, c, live)
+    idx, counts = _map_rows(cfg, row, finish, c, live)
     return idx, counts, jnp.zeros((), jnp.int32)
 
 

@@ -242,7 +242,34 @@ def _add_shatter(sub):
     p.add_argument("--vtk", default=None, metavar="DIR", help=_VTK_HELP)
     p.add_argument("--frame-every", type=float, default=_default(O, "frame_every"), metavar="SECONDS",
                    help=_FRAME_HELP)
+    _add_checkpoint(p)
     p.set_defaults(func=_run_shatter)
+
+
+def _add_checkpoint(p):
+    """--checkpoint / --checkpoint-every / --restart (shatter, chute)."""
+    p.add_argument("--checkpoint", default=None, metavar="FILE",
+                   help="write the whole run (particles, springs, lists, counters, records) to FILE, atomically, "
+                        "every --checkpoint-every seconds and at the end")
+    p.add_argument("--checkpoint-every", type=_non_negative_float, default=600.0, metavar="SECONDS",
+                   help="wall seconds between checkpoints (0: after every chunk)")
+    p.add_argument("--restart", default=None, metavar="FILE",
+                   help="continue the run a checkpoint FILE was written by (give the same options); the result "
+                        "equals the uninterrupted run bit for bit")
+
+
+def _non_negative_float(text):
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative number, got {text!r}") from None
+    if not (value >= 0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a non-negative number, got {text!r}")
+    return value
+
+
+def _checkpoint_options(args) -> dict:
+    return {"checkpoint": args.checkpoint, "checkpoint_every": args.checkpoint_every, "restart": args.restart}
 
 
 def _run_shatter(args):
@@ -254,7 +281,7 @@ def _run_shatter(args):
         breakage=not args.no_breakage, particle_contact=not args.no_particle_contact, levels=args.levels,
         stiffness=args.stiffness, dt=args.dt, dtype=args.dtype, seed=args.seed, model=args.model,
         exact_polyhedra=args.exact_polyhedra, capacity=args.capacity, frame_every=args.frame_every),
-        output=args.out, png=args.png, vtk=args.vtk)
+        output=args.out, png=args.png, vtk=args.vtk, **_checkpoint_options(args))
     out.pop("_result", None)
     out.update(output=args.out, png=args.png, vtk=args.vtk)
     from jaxbreak.cli.output import psd_png_beside, write_psd_outputs
@@ -299,6 +326,7 @@ def _add_chute(sub):
     p.add_argument("--vtk", default=None, metavar="DIR", help=_VTK_HELP)
     p.add_argument("--frame-every", type=float, default=_default(O, "frame_every"), metavar="SECONDS",
                    help=_FRAME_HELP)
+    _add_checkpoint(p)
     p.set_defaults(func=_run_chute)
 
 
@@ -310,7 +338,7 @@ def _run_chute(args):
                                  resolution=args.resolution, walls_stl=tuple(args.stl), dt=args.dt,
                                  dtype=args.dtype, seed=args.seed, breakage=args.breakage, levels=args.levels,
                                  model=args.model, frame_every=args.frame_every),
-                    output=args.out, png=args.png, vtk=args.vtk)
+                    output=args.out, png=args.png, vtk=args.vtk, **_checkpoint_options(args))
     out.pop("_result", None)
     out.update(output=args.out, png=args.png, vtk=args.vtk)
     from jaxbreak.cli.output import psd_png_beside, write_psd_outputs

@@ -14,9 +14,11 @@ import numpy as np
 
 from jaxbreak.physics.narrowphase import polyhedron_features, stack_features
 
-__all__ = ["attach_features", "FEATURE_FLOAT_KEYS", "pair_buckets"]
+__all__ = ["attach_features", "FEATURE_FLOAT_KEYS", "pair_buckets", "support_bound_table", "SUPPORT_CELLS"]
 
-FEATURE_FLOAT_KEYS = ("vertices", "face_normals", "face_offsets", "edge_dirs")
+FEATURE_FLOAT_KEYS = ("vertices", "face_normals", "face_offsets", "edge_dirs", "support_bound")
+#: cells per cube face edge of the support-bound table (6 n^2 directions, about 7 degrees apart)
+SUPPORT_CELLS = 12
 _PLACEHOLDER = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1.0]]) * 1e-6
 
 
@@ -56,6 +58,49 @@ def pair_buckets(templates, *, smallest: int = 16):
     return tuple(buckets), bucket_of
 
 
+def support_bound_table(vertices, n: int = SUPPORT_CELLS) -> np.ndarray:
+    """(S, 6 n^2) upper bounds of each shape's support function h(w) = max_v v . w [m] over the
+    cells of a cube map of directions (body frame; lookup: ``pair_geometry.support_upper``).
+
+    ``vertices`` (S, V, 3) body-frame vertices (padded by repetition).  Cell c holds the
+    directions whose cube point (w / max|w_k|) lies in its square; t_c is its normalised
+    centre and alpha_c the largest angle from t_c to its corners, so that the cap of angular
+    radius alpha_c around t_c holds the cell (a convex spherical quadrilateral).  For a
+    vertex at angle theta from t_c, v . w <= |v| cos(max(theta - alpha_c, 0)) over the cap;
+    the maximum over the vertices bounds h(w) for every unit w in the cell: a bound, never an
+    estimate, plus a margin of 1e-5 R (R = max |v|) for the rounding of the lookup in float32.
+    """
+    v = np.asarray(vertices, np.float64)
+    edges = -1.0 + 2.0 * np.arange(n + 1) / n
+    mid = 0.5 * (edges[:-1] + edges[1:])
+    dirs, alpha = [], []
+    for face in range(6):
+        k, sign = face // 2, 1.0 if face % 2 == 0 else -1.0
+        for iu in range(n):
+            for iv in range(n):
+                def direction(a, b):
+                    w = np.zeros(3)
+                    w[k], w[(k + 1) % 3], w[(k + 2) % 3] = sign, a, b
+                    return w / np.linalg.norm(w)
+                t = direction(mid[iu], mid[iv])
+                corners = [direction(edges[iu + a], edges[iv + b]) for a in (0, 1) for b in (0, 1)]
+                dirs.append(t)
+                alpha.append(max(np.arccos(np.clip(c @ t, -1.0, 1.0)) for c in corners))
+    dirs, alpha = np.asarray(dirs), np.asarray(alpha)
+    cos_a, sin_a = np.cos(alpha), np.sin(alpha)
+    out = np.empty((len(v), len(dirs)))
+    step = max(1, (1 << 22) // max(v.shape[1] * len(dirs), 1))     # shapes per block (bounded memory)
+    for a in range(0, len(v), step):
+        vb = v[a:a + step]
+        norm2 = np.einsum("svk,svk->sv", vb, vb)[..., None]                       # (s, V, 1)
+        along = vb @ dirs.T                                                       # (s, V, D) = |v| cos(theta)
+        across = np.sqrt(np.maximum(norm2 - along * along, 0.0))                 # |v| sin(theta)
+        # the cap of angular radius alpha around t holds the cell: v . w <= |v| cos(max(theta - alpha, 0))
+        reach = np.where(along >= np.sqrt(norm2) * cos_a, np.sqrt(norm2), along * cos_a + across * sin_a)
+        out[a:a + step] = reach.max(axis=1) + 1e-5 * np.sqrt(norm2.max(axis=1))
+    return out
+
+
 def attach_features(table, templates, *, dtype="float32", pair_classes=None):
     """Return ``table`` with ``features`` set: a dict of (S, ...) arrays (see narrowphase),
     and ``pair_bucket`` (S,) when ``pair_classes`` (the ``bucket_of`` list of
@@ -67,6 +112,7 @@ def attach_features(table, templates, *, dtype="float32", pair_classes=None):
                                   max_edges=sizes["edges"], max_edge_dirs=sizes["edge_dirs"],
                                   max_triangles=sizes["triangles"]) for t in templates]
     stacked = stack_features(padded)
+    stacked["support_bound"] = support_bound_table(stacked["vertices"])
     f = jnp.dtype(dtype)
     feats = {k: jnp.asarray(v, f if k in FEATURE_FLOAT_KEYS else None) for k, v in stacked.items()}
     pair_bucket = None if pair_classes is None else jnp.asarray(pair_classes, jnp.int32)

@@ -8,6 +8,8 @@ Normals point from particle A (``i``) to particle B (``j``).
 """
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 
@@ -15,7 +17,7 @@ from jaxbreak.core import quaternion as quat
 from jaxbreak.core.compaction import compact_mask, pad_row
 from jaxbreak.physics import narrowphase as nph
 
-__all__ = ["face_sat_contact", "pair_contacts", "bucketed_face_sat"]
+__all__ = ["face_sat_contact", "pair_contacts", "bucketed_face_sat", "centre_line_separated", "support_upper"]
 
 
 def face_sat_contact(fa, fb):
@@ -48,6 +50,41 @@ def face_sat_contact(fa, fb):
     return depth, n, 0.5 * (ca + cb)
 
 
+def support_upper(bound, sid, w):
+    """Upper bounds (E,) of the support h(w) = max_v v . w of shapes ``sid`` (E,) along their
+    body-frame unit directions ``w`` (E, 3), from the cube-map table ``bound`` (S, 6 n^2)
+    (:func:`jaxbreak.physics.features.support_bound_table`): one table entry per pair, no
+    vertex is read."""
+    n = math.isqrt(bound.shape[1] // 6)
+    k = jnp.argmax(jnp.abs(w), axis=-1)
+    comp = lambda m: jnp.take_along_axis(w, m[:, None], axis=-1)[:, 0]
+    wk = comp(k)
+    inv = 1 / jnp.maximum(jnp.abs(wk), jnp.finfo(w.dtype).tiny)
+    cell = lambda x: jnp.clip(jnp.floor((x * inv + 1) * (n / 2)), 0, n - 1).astype(jnp.int32)
+    face = 2 * k.astype(jnp.int32) + (wk < 0).astype(jnp.int32)
+    k = k.astype(jnp.int32)
+    return bound[sid, face * (n * n) + cell(comp((k + 1) % 3)) * n + cell(comp((k + 2) % 3))]
+
+
+def centre_line_separated(bound, sid_a, sid_b, rotation_a, rotation_b, x_a, x_b):
+    """(E,) bool: the line through the two centres separates polyhedra A and B, proved with
+    upper bounds of their supports along it (:func:`support_upper`), so the pair cannot touch.
+
+    ``bound`` (S, 6 n^2) support-bound table, ``sid_*`` (E,) shape ids, ``rotation_*``
+    (E, 3, 3), ``x_*`` (E, 3) [m].  A pass proves nothing (the face SAT decides).  It is the
+    cheap exit of the fast pair test: the bounding spheres of Voronoi fragments are loose,
+    and in a breaking charge most pairs whose spheres overlap are separated along their
+    centre line (2.6 % touch), found here at the cost of a bounding-sphere test instead of
+    the V_b F_a + V_a F_b dot products of the face SAT.  Coincident centres: never separated.
+    """
+    d = x_b - x_a
+    dist = jnp.sqrt(quat.dot3(d, d))
+    u = d / jnp.maximum(dist, jnp.finfo(d.dtype).tiny)[:, None]
+    reach = support_upper(bound, sid_a, quat.matvec_t(rotation_a, u)) + support_upper(
+        bound, sid_b, quat.matvec_t(rotation_b, -u))
+    return (reach < dist) & (dist > 0)
+
+
 def _fast_features(features, sid, rotation, position, n_vertices: int, n_faces: int):
     """World-frame features of ``face_sat_contact`` for shapes ``sid`` (E,), cut to their
     size class's first ``n_vertices`` / ``n_faces`` entries (the rest pads by repetition)."""
@@ -66,7 +103,8 @@ def bucketed_face_sat(cfg, params, state, geo, i, j, evaluate):
     A pair belongs to the class of its larger shape and is evaluated with that class's
     V_b vertices and F_b faces only, on a compacted list of ``cfg.pair_capacity[b]``
     entries, so that fragment pairs do not pay for a parent's geometry.  Pairs not in
-    ``evaluate`` (E,) bool (dead, sentinel, spheres) get depth -1.
+    ``evaluate`` (E,) bool (dead, sentinel, spheres) and pairs separated along their centre
+    line (:func:`centre_line_separated`, tested first) get depth -1.
 
     Returns ``depth`` (E,), ``normal`` (E, 3), ``point`` (E, 3) and ``overflow`` (bool:
     a class had more pairs than its capacity; the caller sets ``PAIR_BUCKET_OVERFLOW``).
@@ -77,11 +115,12 @@ def bucketed_face_sat(cfg, params, state, geo, i, j, evaluate):
     pos, rot = pad_row(state.position), pad_row(geo.rotation)
     bucket = params.shapes.pair_bucket
     cls = jnp.maximum(bucket[sid[i]], bucket[sid[j]])
+    feats = params.shapes.features
+    evaluate = evaluate & ~centre_line_separated(feats["support_bound"], sid[i], sid[j], rot[i], rot[j], pos[i], pos[j])
     depth = jnp.full((E,), -1, dtype)
     normal = jnp.zeros((E, 3), dtype)
     point = jnp.zeros((E, 3), dtype)
     overflow = jnp.zeros((), bool)
-    feats = params.shapes.features
     for b, ((nv, nf), capacity) in enumerate(zip(cfg.pair_buckets, cfg.pair_capacity)):
         sel, count = compact_mask((evaluate & (cls == b))[:, None], capacity)     # indices into E
         overflow = overflow | (count > capacity)
@@ -120,10 +159,13 @@ def pair_contacts(cfg, params, state, geo, i, j, valid=None):
         wj = {k: take(v, j) for k, v in world.items()}
     if not cfg.bucketed_pairs:
         if cfg.exact_polyhedra:
-            poly = jax.vmap(lambda a, b: nph.polyhedron_polyhedron(a, b))
-        else:
-            poly = jax.vmap(face_sat_contact)
-        depth, normal, point = poly(wi, wj)
+            depth, normal, point = jax.vmap(lambda a, b: nph.polyhedron_polyhedron(a, b))(wi, wj)
+        else:   # as the size classes do: the centre line first (its separated pairs: depth -1)
+            depth, normal, point = jax.vmap(face_sat_contact)(wi, wj)
+            sep = centre_line_separated(params.shapes.features["support_bound"], take(state.shape_id, i),
+                                        take(state.shape_id, j), take(geo.rotation, i), take(geo.rotation, j), xi, xj)
+            depth = jnp.where(sep, -1, depth)
+            normal, point = jnp.where(sep[:, None], 0, normal), jnp.where(sep[:, None], 0, point)
     if cfg.has_spheres:
         def sph_poly(c, r, f):
             return nph.sphere_polyhedron(c, r, f["vertices"], f["face_normals"], f["face_offsets"], f["triangles"])

@@ -9,7 +9,6 @@ k_n = 1e7 N/m, k_t = 2/7 k_n, e = 0.43 to the walls and 0.75 between particles, 
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 
 import jax

@@ -350,15 +350,20 @@ def _initial_capacity(scene, opts) -> int:
 
 
 def run_chute(opts: ChuteOptions, *, output: str | None = None, png: str | None = None, progress=None,
-              vtk: str | None = None) -> dict:
+              vtk: str | None = None, checkpoint: str | None = None, checkpoint_every: float = 600.0,
+              restart: str | None = None) -> dict:
     """Run the chute; ``output``: HDF5 result file, ``png``: snapshot, ``vtk``: folder for a
     ParaView time series (:func:`jaxbreak.io.vtk.write_vtk`, a frame per chunk).
 
     The summary holds the mass balance (``mass_fed_kg`` = ``mass_out_kg`` +
     ``mass_in_domain_kg``), the outlet PSD (``psd_outlet``, class -> mass fraction), the
     fines fraction at the outlet (the finest class), the breakage events and the wall
-    impact statistics (``wall_impacts``, see :func:`wall_impact_summary`)."""
-    check_outputs({"output": output, "png": png})   # before any work
+    impact statistics (``wall_impacts``, see :func:`wall_impact_summary`).
+    ``checkpoint`` / ``checkpoint_every`` / ``restart``: see :func:`jaxbreak.runner.simulate`."""
+    check_outputs({"output": output, "png": png, "checkpoint": checkpoint})   # before any work
+    from jaxbreak.io.checkpoint import check_restart
+
+    check_restart(restart)
     t0 = time.perf_counter()
     scene, extra = chute_scene(opts)
     patterns_s = time.perf_counter() - t0
@@ -370,6 +375,7 @@ def run_chute(opts: ChuteOptions, *, output: str | None = None, png: str | None 
     # the scene starts empty: first list sizes for the particles expected, not for none (each
     # overflow would grow a list, re-run the chunk and compile a new step)
     res = simulate(scene, state, n_steps, chunk_steps=opts.chunk_steps, progress=progress, record=chute_record,
+                   checkpoint=checkpoint, checkpoint_every=checkpoint_every, restart=restart,
                    capacity="auto" if opts.capacity is None else int(opts.capacity), initial_capacity=initial,
                    max_neighbors=16, active_capacity=max(64, initial // 2), wall_capacity=max(64, initial // 2),
                    **frame_options(opts.frame_every, scene.dt, opts.chunk_steps))
@@ -400,7 +406,7 @@ def run_chute(opts: ChuteOptions, *, output: str | None = None, png: str | None 
                "kinetic_energy_final_J": float(res.records["kinetic_energy"][-1]),
                "capacity": final.capacity, "initial_capacity": initial, "capacity_reallocations": res.reallocations,
                "n_walls": len(scene.walls), "patterns_s": patterns_s, "compile_s": res.timings["compile_s"],
-               "run_s": res.timings["run_s"]}
+               "run_s": res.timings["run_s"], "compiles": res.timings["compiles"]}
     if output is not None:
         from jaxbreak.io.results import write_result
         write_result(output, res, summary=summary, scene=scene)

@@ -117,12 +117,18 @@ def _charge(opts: ShatterOptions, rng):
 
 
 def run_shatter(opts: ShatterOptions, *, output: str | None = None, png: str | None = None, progress=None,
-                vtk: str | None = None) -> dict:
+                vtk: str | None = None, checkpoint: str | None = None, checkpoint_every: float = 600.0,
+                restart: str | None = None) -> dict:
     """Run the shatter test; ``output``: HDF5 result file, ``png``: snapshot, ``vtk``: folder
-    for a ParaView time series (:func:`jaxbreak.io.vtk.write_vtk`, a frame per chunk)."""
+    for a ParaView time series (:func:`jaxbreak.io.vtk.write_vtk`, a frame per chunk);
+    ``checkpoint`` / ``checkpoint_every`` / ``restart``: see :func:`jaxbreak.runner.simulate`
+    (a restart takes the same options as the run that wrote the checkpoint)."""
     from jaxbreak.core.quaternion import random_np
 
-    check_outputs({"output": output, "png": png})   # before any work
+    check_outputs({"output": output, "png": png, "checkpoint": checkpoint})   # before any work
+    from jaxbreak.io.checkpoint import check_restart
+
+    check_restart(restart)
     t0 = time.perf_counter()
     scene, extra = shatter_scene(opts)
     patterns_s = time.perf_counter() - t0
@@ -153,9 +159,11 @@ def run_shatter(opts: ShatterOptions, *, output: str | None = None, png: str | N
     res = simulate(scene, state, n_steps, chunk_steps=opts.chunk_steps,
                    **frame_options(opts.frame_every, scene.dt, opts.chunk_steps),
                    progress=progress, capacity="auto" if opts.capacity is None else int(opts.capacity),
-                   initial_capacity=initial, **kw)
+                   initial_capacity=initial, checkpoint=checkpoint, checkpoint_every=checkpoint_every,
+                   restart=restart, **kw)
     summary.update(capacity=res.state.capacity, initial_capacity=initial, capacity_reallocations=res.reallocations,
-                   patterns_s=patterns_s, compile_s=res.timings["compile_s"], run_s=res.timings["run_s"])
+                   patterns_s=patterns_s, compile_s=res.timings["compile_s"], run_s=res.timings["run_s"],
+                   compiles=res.timings["compiles"])
     final = res.state
     alive = np.asarray(final.alive)
     mass = np.asarray(final.mass, np.float64)[alive]

@@ -140,6 +140,28 @@ def test_cell_equals_dense_and_wide_stencil(dtype):
         assert list_pairs(n) == ref
 
 
+@pytest.mark.parametrize("method", ["cell", "dense"])
+def test_rows_evaluated_live_first_give_the_whole_list(method):
+    """Builds in row chunks evaluate only the chunks holding live rows (a breaking charge's
+    slot window is mostly dead): the list equals the one built in a single chunk over every
+    row, entry for entry, with live rows scattered among many dead ones, after an update too."""
+    pos, rad, alive = polydisperse(5, c=640, dead_frac=0.6)
+    whole = nb.allocate(pos, rad, alive, skin=SKIN, method=method, row_chunk=640)
+    chunked = nb.allocate(pos, rad, alive, skin=SKIN, method=method, row_chunk=48,
+                          max_neighbors=whole.config.max_neighbors,
+                          **({"cell_capacity": whole.config.cell_capacity} if method == "cell" else {}))
+    assert chunked.config.row_chunk == 48 and whole.config.row_chunk == 640
+    np.testing.assert_array_equal(np.asarray(chunked.idx), np.asarray(whole.idx))
+    assert_matches(chunked, pos, rad, alive, SKIN)
+    born = np.flatnonzero(~alive)[:30]                 # some dead slots come alive (fragments)
+    alive2, pos2, rad2 = alive.copy(), pos.copy(), rad.copy()
+    alive2[born], rad2[born] = True, 0.005
+    pos2[born] = pos[np.flatnonzero(alive)[:30]] + 0.004
+    moved = [jax.jit(nb.update)(n, pos2, rad2, alive2) for n in (whole, chunked)]
+    np.testing.assert_array_equal(np.asarray(moved[1].idx), np.asarray(moved[0].idx))
+    assert_matches(moved[1], pos2, rad2, alive2, SKIN)
+
+
 def lattice(n=7, spacing=0.03, r=0.01):
     g = np.arange(n) * spacing
     pos = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)

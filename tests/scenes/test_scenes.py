@@ -1,4 +1,5 @@
 """Scenes end to end: shatter, chute, bench, CLI (issues: bulk flow, breakage)."""
+import dataclasses
 import json
 import math
 import subprocess
@@ -96,6 +97,47 @@ def test_shatter_with_breakage_conserves_mass(tmp_path):
     assert out["mass_final_kg"] == pytest.approx(out["mass_initial_kg"], rel=1e-12)
     assert sum(out["psd"].values()) == pytest.approx(1.0, abs=1e-12)
     assert (tmp_path / "s.h5").stat().st_size > 0 and (tmp_path / "s.png").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_shatter_restarted_from_a_checkpoint_equals_the_uninterrupted_run(tmp_path, monkeypatch):
+    """A shatter run with breakage interrupted after its first chunk (Ctrl-C) and restarted
+    from its checkpoint ends bitwise equal to the uninterrupted run: positions, fragments,
+    PSD records, breakage events (the same options as the test above: shared compiles)."""
+    import jaxbreak.runner as runner
+    from jaxbreak.core.progress import Progress
+
+    opts = ShatterOptions(n_particles=6, height=3.8, resolution=4, breakage=True, dtype="float64",
+                          duration=0.0015, model=three_class_model(tmp_path), size_classes=("25-40", "16-25", "10-16"),
+                          chunk_steps=300)
+    whole = run_shatter(opts)["_result"]
+    ckpt = tmp_path / "run.ckpt"
+
+    class Interrupted(Progress):
+        calls = 0
+
+        def update(self, n):
+            Interrupted.calls += 1
+            if Interrupted.calls == 2:        # the second chunk has run: only the first is saved
+                raise KeyboardInterrupt
+            super().update(n)
+
+    monkeypatch.setattr(runner, "Progress", Interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        run_shatter(opts, checkpoint=str(ckpt), checkpoint_every=0)
+    monkeypatch.undo()
+    assert ckpt.is_file()
+    again = run_shatter(opts, restart=str(ckpt))["_result"]
+    assert whole.n_steps == again.n_steps and int(whole.state.breakage_events) >= 1
+    for name in ("position", "velocity", "orientation", "alive", "shape_id", "mass", "breakage_events"):
+        np.testing.assert_array_equal(np.asarray(getattr(again.state, name)), np.asarray(getattr(whole.state, name)),
+                                      err_msg=name)
+    np.testing.assert_array_equal(again.records["class_mass"], whole.records["class_mass"])
+    # a checkpoint of another run is refused, naming the file
+    with pytest.raises(ValueError, match="run.ckpt.*different run"):
+        run_shatter(dataclasses.replace(opts, seed=1), restart=str(ckpt))
+    with pytest.raises(ValueError, match="not a file"):
+        run_shatter(opts, restart=str(tmp_path / "missing.ckpt"))
 
 
 @pytest.mark.slow

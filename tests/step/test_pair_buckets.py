@@ -118,3 +118,43 @@ def test_moved_springs_equal_brute_force_match(C, K, K_new):
     flat = np.concatenate([flat, np.full(5, C * K, np.int32)])
     got = move_springs(jnp.asarray(spring), jnp.asarray(old, jnp.int32), jnp.asarray(flat), jnp.asarray(new, jnp.int32))
     np.testing.assert_array_equal(np.asarray(got), expected)
+
+
+def test_centre_line_exit_never_drops_a_touching_pair():
+    """The centre line is only taken as separating when it is one: every pair it separates
+    has no penetration by the exact Gauss-map SAT (an independent test), and in a dense
+    cluster of fragment-like shapes it separates a good share of the bounding-sphere pairs
+    (else the exit would be vacuous)."""
+    from jaxbreak.core import quaternion as quat
+    from jaxbreak.physics import narrowphase as nph
+    from jaxbreak.physics.pair_geometry import centre_line_separated
+
+    from jaxbreak.world.shapes import convex_polyhedron
+
+    rng = np.random.default_rng(11)
+    # flat, elongated fragment-like hulls (loose bounding spheres, as Voronoi fragments have)
+    shapes = [convex_polyhedron(rng.normal(size=(nv, 3)) * np.array([1.0, 0.55, 0.3]) * 0.006)
+              for nv in (8, 14, 20, 30)]
+    p = mat.Material("p", 2000.0, 0.25, 1e7)
+    scene = Scene(shapes=shapes, materials=[p], interactions={("p", "p"): mat.Interaction(0.5, 0.3, stiffness=1e6)},
+                  effects=Effects(gravity=False, walls=False, particle_contact=True), stiffness=1e6, dt=1e-6,
+                  dtype="float64", allow_large_dt=True)
+    n = 120
+    state = scene.make_state(capacity=n, position=rng.uniform(-0.03, 0.03, (n, 3)), shape_id=rng.integers(0, 4, n),
+                             orientation=random_np(rng, n), max_initial_overlap=None)
+    params = scene.params()
+    i, j = np.triu_indices(n, 1)
+    pos, sid = np.asarray(state.position), np.asarray(state.shape_id)
+    r = np.asarray(params.shapes.radius)[sid]
+    near = np.linalg.norm(pos[i] - pos[j], axis=1) < r[i] + r[j]
+    i, j = jnp.asarray(i[near]), jnp.asarray(j[near])
+    rot = quat.to_matrix(state.orientation)
+    sep = np.asarray(centre_line_separated(params.shapes.features["support_bound"], state.shape_id[i], state.shape_id[j],
+                                           rot[i], rot[j], state.position[i], state.position[j]))
+    feats = {k: v[state.shape_id] for k, v in params.shapes.features.items()}
+    world = jax.vmap(nph.transform_features)(feats, rot, state.position)
+    side = lambda k: {key: v[k] for key, v in world.items()}
+    depth = np.asarray(jax.vmap(lambda a, b: nph.polyhedron_polyhedron(a, b)[0])(side(i), side(j)))
+    assert len(sep) > 100 and 0.2 < sep.mean() < 0.95, (len(sep), sep.mean())
+    assert np.all(depth[sep] <= 1e-12), depth[sep].max()
+    assert np.any(depth[~sep] > 0)
