@@ -25,7 +25,7 @@ from jaxbreak.broadphase.contact_lists import (allocate_pairs, overflowed, pair_
 from jaxbreak.core.devices import batch_compiler_options, batch_sharding, check_devices
 from jaxbreak.core.errors import NONFINITE, ErrorCode, describe_errors
 from jaxbreak.core.progress import Progress, note
-from jaxbreak.core.validation import resolve_capacity
+from jaxbreak.core.validation import format_bytes, memory_limit, resolve_capacity
 from jaxbreak.io.results import write_result
 from jaxbreak.observables import default_record
 from jaxbreak.step import make_step
@@ -143,6 +143,18 @@ MAX_CAPACITY = 1 << 22
 
 def _bits(x) -> int:
     return int(np.bitwise_or.reduce(np.asarray(x, np.int64).reshape(-1))) if np.size(x) else 0
+
+
+def _check_footprint(fail, state, pairs, what: str, cfg) -> None:
+    """Growth is capped by the memory estimate (``core.validation.memory_limit``): past it the
+    run fails, naming the capacities and the memory they would need."""
+    leaves = jax.tree_util.tree_leaves(state) + ([] if pairs is None else jax.tree_util.tree_leaves(pairs))
+    need = sum(x.nbytes for x in leaves)
+    if need > memory_limit():
+        sizes = f"neighbour list {tuple(pairs.nbrs.idx.shape)}" if pairs is not None else ""
+        sizes += f", wall capacity {cfg.wall_capacity}, pair classes {cfg.pair_capacity}"
+        fail(f"{what} ({sizes.lstrip(', ')}) would need about {format_bytes(need)} of memory, more than the "
+             f"{format_bytes(memory_limit())} allowed (JAXBREAK_MAX_MEMORY sets the limit)")
 
 
 def _bytes_per_slot(state, pairs) -> float:
@@ -386,6 +398,7 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
             pairs = reallocate_pairs(scene, params, state, new_pairs, start=pairs, end_state=new_state)
             grew = True
         if grew:
+            _check_footprint(fail, state, pairs, "growing the contact lists", cfg)
             reallocations += 1
             continue
         if (new_bits & ErrorCode.SLOT_OVERFLOW) and slots.growing:
@@ -397,6 +410,11 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
                      f"({slots.limit}): at least {needed} (about {gib:.2g} GiB) for this chunk; pass capacity >= "
                      f"{needed}" + (" (or capacity='auto')" if slots.fixed else ""))
             grown = slots.next_window(int(np.max(np.asarray(new_state.slots_needed))))
+            need = grown * _bytes_per_slot(state, pairs)
+            if need > memory_limit():
+                fail(f"step {int(np.max(state.step))}: breakage needs {grown} particle slots, about "
+                     f"{format_bytes(need)} of memory, more than the {format_bytes(memory_limit())} allowed "
+                     "(JAXBREAK_MAX_MEMORY sets the limit)")
             # Re-run the chunk from its start with more slots: fragments are never dropped.
             slots.window = grown
             state = resize_state(state, grown)

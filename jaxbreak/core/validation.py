@@ -11,7 +11,7 @@ from typing import Callable
 import numpy as np
 
 __all__ = ["positive_number", "finite_number", "positive_int", "optional_positive_int", "resolve_capacity",
-           "SLOT_BYTES", "memory_limit", "check_memory"]
+           "SLOT_BYTES", "memory_limit", "check_memory", "format_bytes"]
 
 
 def finite_number(value, name: str) -> float:
@@ -98,7 +98,8 @@ def memory_limit() -> float:
         return 64 * 2.0**30
 
 
-def _fmt_bytes(n: float) -> str:
+def format_bytes(n: float) -> str:
+    """A byte count for a message: '3.1 GB'."""
     for unit, size in (("TB", 2**40), ("GB", 2**30), ("MB", 2**20), ("kB", 2**10)):
         if n >= size:
             return f"{n / size:.3g} {unit}"
@@ -112,5 +113,5 @@ def check_memory(what: str, slots: float, *, bytes_per_slot: float = SLOT_BYTES)
     need = float(slots) * float(bytes_per_slot)
     limit = memory_limit()
     if need > limit:
-        raise ValueError(f"{what}: {float(slots):.4g} particle slots would need about {_fmt_bytes(need)} of "
-                         f"memory, more than the {_fmt_bytes(limit)} allowed (JAXBREAK_MAX_MEMORY sets the limit)")
+        raise ValueError(f"{what}: {float(slots):.4g} particle slots would need about {format_bytes(need)} of "
+                         f"memory, more than the {format_bytes(limit)} allowed (JAXBREAK_MAX_MEMORY sets the limit)")

@@ -123,3 +123,16 @@ def test_bad_capacity_options_are_named():
     with pytest.raises(ValueError, match="capacity \\(2\\) is below"):
         simulate(scene, state(N, 0), 1, capacity=2)
     assert int(ErrorCode.SLOT_OVERFLOW) == 2
+
+
+@pytest.mark.slow
+def test_growth_past_the_memory_limit_fails_naming_slots_and_memory(monkeypatch):
+    """Growth is capped by the memory estimate: with JAXBREAK_MAX_MEMORY between what the
+    first window and the grown one need, the run fails with one message naming the slots and
+    the memory instead of allocating (the windows are the ones of the shared float32 run)."""
+    scene, state, steps = _setup("float32")
+    start = state(N, 3)
+    per_slot = sum(x.nbytes for x in jax.tree_util.tree_leaves(start)) / start.capacity
+    monkeypatch.setenv("JAXBREAK_MAX_MEMORY", str(int(per_slot * 12)))     # 12 slots' worth
+    with pytest.raises(SimulationError, match=r"breakage needs \d+ particle slots, about .* of memory.*JAXBREAK_MAX_MEMORY"):
+        simulate(scene, start, steps, chunk_steps=steps // 4, initial_capacity=N, record=psd_record)
