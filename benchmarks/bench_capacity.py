@@ -257,6 +257,12 @@ def main():
         lines += [f"| {k} | {v:.2f} |" for k, v in x["stages_ms"].items()]
         lines += ["", f"Pairs by size class against one padded table: "
                   f"{x['stages_ms']['pairs, one padded table'] / x['stages_ms']['pairs by size class']:.1f}x faster.", ""]
+    if e is not None:
+        step_s = e["stages_ms"]["whole step (run_steps, 20 steps)"] / 1e3
+        lines += [f"At (e)'s cost per step the default shatter run (29 563 steps) would take about "
+                  f"{29563 * step_s / 60:.0f} minutes, and more as fragments multiply: the pairs whose bounding "
+                  "spheres overlap (of which a few per cent touch) and the neighbour-list rebuilds after breakage "
+                  "events are what costs (docs/status.md, Known limits, says what would close it).", ""]
     if c:
         lines += ["**(c) End to end** (wall seconds of the command, cold = empty pattern and XLA caches):", "",
                   "| command | cache | wall s | patterns s | compile s | run s | slots (first → final) | events |",
