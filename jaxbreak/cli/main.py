@@ -173,11 +173,7 @@ def _add_impact25(sub):
     p.add_argument("--out", default=None, help="write the summary JSON here (atomically)")
     p.add_argument("--png", default=None, metavar="FILE",
                    help="PSD bar chart: mass fraction per size class, mean ± std over replicates, the model beside it")
-    p.add_argument("--csv", default=None, metavar="FILE", help=_CSV_HELP)
-    p.add_argument("--json", action="store_true", help=_JSON_HELP)
-    p.add_argument("--vtk", default=None, metavar="DIR", help=_VTK_HELP)
-    p.add_argument("--frame-every", type=float, default=_default(O, "frame_every"), metavar="SECONDS",
-                   help=_FRAME_HELP)
+    _add_outputs(p, O)
     p.set_defaults(func=_run_impact25)
 
 
@@ -237,13 +233,18 @@ def _add_shatter(sub):
     p.add_argument("--png", default="shatter.png",
                    help="3-D snapshot (particles as their polyhedra coloured by size class, plate and walls), "
                         "and the PSD bar chart beside it (NAME_psd.png)")
+    _add_outputs(p, O)
+    _add_checkpoint(p)
+    p.set_defaults(func=_run_shatter)
+
+
+def _add_outputs(p, options):
+    """The output options every scene command shares after its own --out / --png."""
     p.add_argument("--csv", default=None, metavar="FILE", help=_CSV_HELP)
     p.add_argument("--json", action="store_true", help=_JSON_HELP)
     p.add_argument("--vtk", default=None, metavar="DIR", help=_VTK_HELP)
-    p.add_argument("--frame-every", type=float, default=_default(O, "frame_every"), metavar="SECONDS",
+    p.add_argument("--frame-every", type=float, default=_default(options, "frame_every"), metavar="SECONDS",
                    help=_FRAME_HELP)
-    _add_checkpoint(p)
-    p.set_defaults(func=_run_shatter)
 
 
 def _add_checkpoint(p):
@@ -321,11 +322,7 @@ def _add_chute(sub):
     p.add_argument("--png", default="chute.png",
                    help="3-D snapshot (particles as their polyhedra coloured by size, chute walls and belts), "
                         "and the outlet PSD chart beside it (NAME_psd.png)")
-    p.add_argument("--csv", default=None, metavar="FILE", help=_CSV_HELP)
-    p.add_argument("--json", action="store_true", help=_JSON_HELP)
-    p.add_argument("--vtk", default=None, metavar="DIR", help=_VTK_HELP)
-    p.add_argument("--frame-every", type=float, default=_default(O, "frame_every"), metavar="SECONDS",
-                   help=_FRAME_HELP)
+    _add_outputs(p, O)
     _add_checkpoint(p)
     p.set_defaults(func=_run_chute)
 
