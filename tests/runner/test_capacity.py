@@ -30,6 +30,7 @@ def _setup(dtype, velocity=12.0, replicates=None):
     pos = np.column_stack([np.arange(N) * 0.07, np.zeros(N), np.full(N, r + 2e-4)])
     t = math.pi * math.sqrt(scene.shapes[0].mass(opts.density) / opts.stiffness)
     steps = int((2e-4 / velocity + 1.5 * t) / scene.dt) + 2 * opts.delay + 40
+    steps = 4 * math.ceil(steps / 4)     # four equal chunks (steps // 4): one compiled chunk length per window
 
     def state(capacity, seed):
         return scene.make_state(capacity=capacity, position=pos, velocity=[0, 0, -velocity],

@@ -95,13 +95,14 @@ def test_mass_balance_with_breakage(setup):
 
 @pytest.mark.slow
 def test_chute_command_json_summary(tmp_path):
-    """The command end to end (a few milliseconds of the chute with breakage): the summary
-    keys of the issue, the mass balance, the result file and the pictures."""
+    """The command end to end (2 ms of the chute with breakage: 1 914 steps, one chunk, one
+    compile; the first particles are fed by then): the summary keys of the issue, the mass
+    balance, the result file and the pictures."""
     import json
     import subprocess
     import sys
 
-    res = subprocess.run([sys.executable, "-m", "jaxbreak", "chute", "--breakage", "--duration", "0.003",
+    res = subprocess.run([sys.executable, "-m", "jaxbreak", "chute", "--breakage", "--duration", "0.002",
                           "--mass-flow", "30", "--out", "run.h5", "--png", "run.png", "--json"],
                          capture_output=True, text=True, timeout=900, cwd=tmp_path)
     assert res.returncode == 0, res.stderr

@@ -61,7 +61,7 @@ def test_overlapping_fragments_stay_finite(tmp_path):
     contacts) in float32: finite, no particle lost, energy bounded."""
     opts = ShatterOptions(n_particles=6, height=3.8, resolution=4, breakage=True, dtype="float32",
                           duration=0.0016, model=three_class_model(tmp_path), size_classes=("25-40", "16-25", "10-16"),
-                          chunk_steps=300, explosion_offset=-0.0005)
+                          chunk_steps=263, explosion_offset=-0.0005)   # 526 steps: two equal chunks, one compile
     out = run_shatter(opts)
     res = out["_result"]
     assert out["n_breakage_events"] >= 1
@@ -89,9 +89,10 @@ def test_calibrated_model_file_runs_in_the_simulator(tmp_path):
 def test_shatter_with_breakage_conserves_mass(tmp_path):
     """The shatter scene with breakage (a 3-class model): total mass exact (float64), the
     PSD sums to one, the HDF5 output and the PNG snapshot are written."""
+    # 500 steps of 3.05e-6 s in two equal chunks: one compiled chunk length (shared by both tests)
     opts = ShatterOptions(n_particles=6, height=3.8, resolution=4, breakage=True, dtype="float64",
-                          duration=0.0015, model=three_class_model(tmp_path), size_classes=("25-40", "16-25", "10-16"),
-                          chunk_steps=300)
+                          duration=0.00152, model=three_class_model(tmp_path), size_classes=("25-40", "16-25", "10-16"),
+                          chunk_steps=250)
     out = run_shatter(opts, output=str(tmp_path / "s.h5"), png=str(tmp_path / "s.png"))
     assert out["n_breakage_events"] >= 1
     assert out["mass_final_kg"] == pytest.approx(out["mass_initial_kg"], rel=1e-12)
@@ -107,9 +108,10 @@ def test_shatter_restarted_from_a_checkpoint_equals_the_uninterrupted_run(tmp_pa
     import jaxbreak.runner as runner
     from jaxbreak.core.progress import Progress
 
+    # 500 steps of 3.05e-6 s in two equal chunks: one compiled chunk length (shared by both tests)
     opts = ShatterOptions(n_particles=6, height=3.8, resolution=4, breakage=True, dtype="float64",
-                          duration=0.0015, model=three_class_model(tmp_path), size_classes=("25-40", "16-25", "10-16"),
-                          chunk_steps=300)
+                          duration=0.00152, model=three_class_model(tmp_path), size_classes=("25-40", "16-25", "10-16"),
+                          chunk_steps=250)
     whole = run_shatter(opts)["_result"]
     ckpt = tmp_path / "run.ckpt"
 
