@@ -25,3 +25,16 @@ TOL = {
 def tol(dtype: str, kind: str = "roundoff") -> dict:
     """``TOL[dtype][kind]`` (``dtype`` "float32" or "float64")."""
     return TOL[str(dtype)][kind]
+
+
+def assert_same_forces(got, ref, dtype: str):
+    """Two evaluations of one contact stage agree (``Forces`` of each): force, torque and
+    compressive force to the geometry tolerance (absolute part scaled by the largest
+    reference force), contact counts exactly."""
+    import numpy as np
+
+    t = tol(dtype, "geometry")
+    scale = float(np.abs(np.asarray(ref.force)).max())
+    for a, b in ((got.force, ref.force), (got.torque, ref.torque), (got.cf, ref.cf)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=t["rtol"], atol=t["rtol"] * scale)
+    np.testing.assert_array_equal(np.asarray(got.n_contacts), np.asarray(ref.n_contacts))

@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from tolerances import tol
+from tolerances import assert_same_forces, tol
 
 from jaxbreak.broadphase.contact_lists import allocate_pairs, move_springs, pair_capacity_for
 from jaxbreak.core.errors import ErrorCode
@@ -58,11 +58,8 @@ def test_pair_classes_equal_single_padded_evaluation(dtype, with_spheres):
     assert int(sb.errors) == 0
     n_touch = int(np.sum(np.asarray(fp.n_contacts))) // 2
     assert n_touch > 30, n_touch
+    assert_same_forces(fb, fp, dtype)
     t = tol(dtype, "geometry")
-    scale = float(np.abs(np.asarray(fp.force)).max())
-    for a, b in ((fb.force, fp.force), (fb.torque, fp.torque), (fb.cf, fp.cf)):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=t["rtol"], atol=t["rtol"] * scale)
-    np.testing.assert_array_equal(np.asarray(fb.n_contacts), np.asarray(fp.n_contacts))
     np.testing.assert_allclose(np.asarray(pb.spring), np.asarray(pp.spring), rtol=t["rtol"], atol=1e-12)
 
 

@@ -8,7 +8,7 @@ import dataclasses
 
 import numpy as np
 import pytest
-from tolerances import tol
+from tolerances import assert_same_forces, tol
 
 from jaxbreak.core.quaternion import random_np
 from jaxbreak.physics.planes import plane_reach
@@ -50,11 +50,8 @@ def test_bucketed_planes_equal_single_padded_table(dtype):
         out.append((forces, st))
     (fb, sb), (fp, sp) = out
     assert touching > 10 and int(np.sum(np.asarray(fb.n_contacts))) > 10
+    assert_same_forces(fb, fp, dtype)
     t = tol(dtype, "geometry")
-    scale = float(np.abs(np.asarray(fp.force)).max())
-    for a, b in ((fb.force, fp.force), (fb.torque, fp.torque), (fb.cf, fp.cf)):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=t["rtol"], atol=t["rtol"] * scale)
-    np.testing.assert_array_equal(np.asarray(fb.n_contacts), np.asarray(fp.n_contacts))
     np.testing.assert_allclose(np.asarray(sb.wall_spring), np.asarray(sp.wall_spring), rtol=t["rtol"], atol=1e-12)
 
 
