@@ -12,9 +12,11 @@ never compared by name):
    The timer counts down only in steps where CF < F_min (the impact is over).
 3. When the timer reaches 1 with maxCF ≠ 0: v = maxCF / a(m) (Eq. 2), E = v²/2 (Eq. 6),
    the replacement probabilities of the particle's size class by linear interpolation
-   (Fig. 3, clamped at the end knots), one uniform draw with a key derived from the
-   particle's own key and the step — so results do not depend on slot order, padding or
-   batching.  Drawing the particle's own class means no replacement.
+   (Fig. 3, clamped at the end knots), one uniform draw (float32) from the particle's own
+   key, which moves on after every decision it survives — so results do not depend on slot
+   order, padding or batching, and the k-th decision of a particle meets the same number at
+   any time step or precision (common random numbers for comparing settings).  Drawing the
+   particle's own class means no replacement.
 4. Replacement: the parent slot takes fragment 0 of the chosen pattern, free slots (ranked
    by a cumulative sum) take the others.  Each fragment gets the parent's pose composed with
    its template pose, velocity v + ω × r, the parent's ω, zeroed history, level + 1.
@@ -36,6 +38,9 @@ from jaxbreak.core import quaternion as quat
 from jaxbreak.breakage.setup import BreakageConfig, BreakageTables
 from jaxbreak.core.errors import ErrorCode
 from jaxbreak.world.state import ParticleState
+
+# fold_in index of a surviving particle's next decision key (fragments take 1..F, the draw 0)
+_NEXT_DECISION = 0x7FFFFFFF
 
 __all__ = ["breakage_stage"]
 
@@ -92,7 +97,7 @@ def _evaluate(state: ParticleState, params, fire, bc: BreakageConfig) -> Particl
 
     At most ``bc.max_breaks_per_step`` particles are evaluated per step (static, keeps the
     work bounded); further ones keep their timer at 1 and are evaluated in the next steps
-    with a fresh draw — deferred, never dropped.
+    with their own draw — deferred, never dropped.
     """
     t: BreakageTables = params.breakage
     shapes = params.shapes
@@ -110,14 +115,23 @@ def _evaluate(state: ParticleState, params, fire, bc: BreakageConfig) -> Particl
     v = state.max_cf[p] / a
     energy = 0.5 * v * v
     probs = _interp_rows(energy, t.knots, t.probabilities[cls])          # (B, J), Fig. 3
-    keys = jax.vmap(lambda k: jax.random.fold_in(jax.random.wrap_key_data(k), state.step))(state.key[p])
-    u = jax.vmap(lambda k: jax.random.uniform(k, (), dtype))(keys)
+    # The draw is keyed by the particle's own decision chain, not by the step number: the
+    # k-th decision of a particle uses the same uniform whatever the time step, precision or
+    # resolution, so two settings run at the same seeds are compared with common random
+    # numbers (the accuracy study's paired differences).  A particle that survives a
+    # decision moves its key on (``_NEXT_DECISION``); one that breaks hands it to its fragments.
+    parent_keys = jax.vmap(jax.random.wrap_key_data)(state.key[p])
+    # drawn in float32 whatever the state's dtype: float32 and float64 runs meet the same number
+    u = jax.vmap(lambda k: jax.random.uniform(jax.random.fold_in(k, 0), (), jnp.float32))(parent_keys)
+    u = u.astype(dtype)
     cum = jnp.cumsum(probs, axis=1)
     choice = jnp.minimum(jnp.sum(cum < u[:, None] * cum[:, -1:], axis=1), bc.n_classes - 1).astype(jnp.int32)
     nf = t.n_fragments[sid, choice]
     breaks = live & (choice != cls) & (energy >= t.min_energy[cls]) & (nf > 0)
     evaluated = jnp.zeros(C, bool).at[parent].set(live, mode="drop")
+    next_keys = jax.vmap(lambda k: jax.random.key_data(jax.random.fold_in(k, _NEXT_DECISION)))(parent_keys)
     state = state.replace(max_cf=jnp.where(evaluated, 0, state.max_cf),
+                          key=state.key.at[jnp.where(live, parent, C)].set(next_keys, mode="drop"),
                           breakage_timer=jnp.where(deferred, 1, state.breakage_timer).astype(jnp.int32))
 
     nf = jnp.where(breaks, nf, 0)
@@ -163,7 +177,7 @@ def _evaluate(state: ParticleState, params, fire, bc: BreakageConfig) -> Particl
         vel = vel * scale[:, None, None]
         omega_f = omega_f * scale[:, None, None]
     frag_keys = jax.vmap(lambda k: jax.vmap(lambda i: jax.random.key_data(jax.random.fold_in(k, i)))(
-        jnp.arange(1, F + 1)))(jax.vmap(jax.random.wrap_key_data)(state.key[p]))   # (B, F, 2)
+        jnp.arange(1, F + 1)))(parent_keys)                              # (B, F, 2)
 
     def put(field, value):
         value = jnp.broadcast_to(value, (B, F) + field.shape[1:])

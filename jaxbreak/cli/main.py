@@ -51,9 +51,21 @@ def _default(options, name):
 
 _JSON_HELP = "print the summary as JSON (stdout holds nothing else)"
 _DTYPE_HELP = "floating-point precision of the simulation"
+_PRESET = " (default: the --accuracy preset's)"
 _SEED_HELP = "random seed (orientations, breakage draws)"
 _DEVICES_HELP = ("shard the batch over the first N visible devices (default: all, at most one per member; "
                  "results equal one device's bit for bit)")
+
+
+_ACCURACY_HELP = ("accuracy preset: the time step, parent resolution, precision and polyhedron contact the "
+                  "options above leave unset (docs/benchmarks.md, accuracy study); its expected PSD error and "
+                  "cost are in the --json summary")
+
+
+def _add_accuracy(p):
+    from jaxbreak.scenes.accuracy import PRESETS
+
+    p.add_argument("--accuracy", choices=PRESETS, default="balanced", help=_ACCURACY_HELP)
 
 
 def _add_drop(sub):
@@ -74,8 +86,10 @@ def _add_drop(sub):
                    help="rolling friction coefficient [1]")
     p.add_argument("--no-tension", action="store_true", help="Hooke: the dashpot may not pull")
     p.add_argument("--dt", type=float, default=_default(O, "dt"),
-                   help=f"time step [s] (default: contact time / {_default(O, 'steps_per_contact')})")
-    p.add_argument("--dtype", choices=["float32", "float64"], default=_default(O, "dtype"), help=_DTYPE_HELP)
+                   help="time step [s] (default: the contact time / the steps per contact)")
+    p.add_argument("--steps-per-contact", type=_positive_int, default=None,
+                   help="time steps per contact duration, sets dt" + _PRESET)
+    p.add_argument("--dtype", choices=["float32", "float64"], default=None, help=_DTYPE_HELP + _PRESET)
     p.add_argument("--orientations", type=_positive_int, default=_default(O, "orientations"),
                    help="random orientations (one vmapped batch)")
     p.add_argument("--devices", type=_positive_int, default=None, metavar="N", help=_DEVICES_HELP)
@@ -90,16 +104,15 @@ def _add_drop(sub):
                    help="initial angular velocity about +y [rad/s]; switches rotation on")
     p.add_argument("--json", action="store_true", help=_JSON_HELP)
     p.add_argument("--vtk", default=None, metavar="DIR", help=_VTK_HELP)
+    _add_accuracy(p)
     p.set_defaults(func=_run_drop)
 
 
 def _run_drop(args):
     from jaxbreak.scenes.drop import DropOptions, run_drop
 
-    if args.dtype == "float64":
-        import jax
-        jax.config.update("jax_enable_x64", True)
-    opts = DropOptions(shape=args.shape, diameter=args.diameter, density=args.density, resolution=args.resolution,
+    _x64(args, "drop")
+    opts = DropOptions(accuracy=args.accuracy, steps_per_contact=args.steps_per_contact, shape=args.shape, diameter=args.diameter, density=args.density, resolution=args.resolution,
                        velocity=args.velocity, contact=args.contact, restitution=args.restitution,
                        stiffness=args.stiffness, friction=args.friction, rolling_friction=args.rolling_friction,
                        tension=not args.no_tension, dt=args.dt, dtype=args.dtype, orientations=args.orientations,
@@ -158,14 +171,15 @@ def _add_impact25(sub):
                    help="breakage model JSON (none: the embedded illustrative example)")
     p.add_argument("--particles", type=_positive_int, default=_default(O, "n_particles"), help="number of particles")
     p.add_argument("--resolution", type=_positive_int, default=_default(O, "resolution"),
-                   help="UV-sphere resolution of the parent")
+                   help="UV-sphere resolution of the parent" + _PRESET)
     p.add_argument("--levels", type=_positive_int, default=_default(O, "levels"),
                    help="breakage levels L (multiple breakage)")
-    p.add_argument("--delay", type=_positive_int, default=_default(O, "delay"), help="breakage delay [steps]")
+    p.add_argument("--delay", type=_positive_int, default=None,
+                   help="breakage delay [steps] (default: 75 at the preset's step, the same time at a finer one)")
     p.add_argument("--stiffness", type=float, default=_default(O, "stiffness"), help="Hooke normal stiffness [N/m]")
     p.add_argument("--dt", type=float, default=_default(O, "dt"),
                    help="time step [s] (default: the largest the time-step check allows, at most 5e-6)")
-    p.add_argument("--dtype", choices=["float32", "float64"], default=_default(O, "dtype"), help=_DTYPE_HELP)
+    p.add_argument("--dtype", choices=["float32", "float64"], default=None, help=_DTYPE_HELP + _PRESET)
     p.add_argument("--seed", type=int, default=_default(O, "seed"), help=_SEED_HELP)
     p.add_argument("--offset", type=float, default=_default(O, "explosion_offset"), help="explosion offset [m]")
     p.add_argument("--capacity", type=_positive_int, default=_default(O, "capacity"),
@@ -174,15 +188,16 @@ def _add_impact25(sub):
     p.add_argument("--png", default=None, metavar="FILE",
                    help="PSD bar chart: mass fraction per size class, mean ± std over replicates, the model beside it")
     _add_outputs(p, O)
+    _add_accuracy(p)
     p.set_defaults(func=_run_impact25)
 
 
 def _run_impact25(args):
     from jaxbreak.scenes.impact25 import ImpactOptions, run_impact
 
-    _x64(args)
+    _x64(args, "impact25")
     out = run_impact(ImpactOptions(
-        velocity=args.velocity, replicates=args.replicates, model=args.model, n_particles=args.particles,
+        accuracy=args.accuracy, velocity=args.velocity, replicates=args.replicates, model=args.model, n_particles=args.particles,
         resolution=args.resolution, levels=args.levels, delay=args.delay, stiffness=args.stiffness, dt=args.dt,
         dtype=args.dtype, seed=args.seed, explosion_offset=args.offset, capacity=args.capacity,
         frame_every=args.frame_every, devices=args.devices), vtk=args.vtk)
@@ -214,16 +229,17 @@ def _add_shatter(sub):
     p.add_argument("--duration", type=float, default=_default(O, "duration"),
                    help="simulated time after the impact [s] (the charge's top layer lands after about 0.02 s)")
     p.add_argument("--resolution", type=_positive_int, default=_default(O, "resolution"),
-                   help="UV-sphere resolution (paper: 18)")
+                   help="UV-sphere resolution (paper: 18)" + _PRESET)
     p.add_argument("--no-breakage", action="store_true", help="switch breakage off")
     p.add_argument("--no-particle-contact", action="store_true", help="switch particle-particle contacts off")
-    p.add_argument("--exact-polyhedra", action="store_true", help="exact SAT for polyhedron pairs (slow)")
+    p.add_argument("--exact-polyhedra", action="store_true", default=None,
+                   help="exact SAT for polyhedron pairs (slow; default: the accuracy preset's)")
     p.add_argument("--levels", type=_positive_int, default=_default(O, "levels"),
                    help="breakage levels L (multiple breakage)")
     p.add_argument("--stiffness", type=float, default=_default(O, "stiffness"), help="Hooke normal stiffness [N/m]")
     p.add_argument("--dt", type=float, default=_default(O, "dt"),
                    help="time step [s] (default: the largest the time-step check allows, at most 5e-6)")
-    p.add_argument("--dtype", choices=["float32", "float64"], default=_default(O, "dtype"), help=_DTYPE_HELP)
+    p.add_argument("--dtype", choices=["float32", "float64"], default=None, help=_DTYPE_HELP + _PRESET)
     p.add_argument("--seed", type=int, default=_default(O, "seed"), help=_SEED_HELP)
     p.add_argument("--model", default=_default(O, "model"),
                    help="breakage model JSON (none: the embedded illustrative example)")
@@ -235,6 +251,7 @@ def _add_shatter(sub):
                         "and the PSD bar chart beside it (NAME_psd.png)")
     _add_outputs(p, O)
     _add_checkpoint(p)
+    _add_accuracy(p)
     p.set_defaults(func=_run_shatter)
 
 
@@ -276,9 +293,9 @@ def _checkpoint_options(args) -> dict:
 def _run_shatter(args):
     from jaxbreak.scenes.shatter import ShatterOptions, run_shatter
 
-    _x64(args)
+    _x64(args, "shatter")
     out = run_shatter(ShatterOptions(
-        n_particles=args.particles, height=args.height, duration=args.duration, resolution=args.resolution,
+        accuracy=args.accuracy, n_particles=args.particles, height=args.height, duration=args.duration, resolution=args.resolution,
         breakage=not args.no_breakage, particle_contact=not args.no_particle_contact, levels=args.levels,
         stiffness=args.stiffness, dt=args.dt, dtype=args.dtype, seed=args.seed, model=args.model,
         exact_polyhedra=args.exact_polyhedra, capacity=args.capacity, frame_every=args.frame_every),
@@ -311,12 +328,12 @@ def _add_chute(sub):
     p.add_argument("--shape", choices=["sphere", "uvsphere"], default=None,
                    help="particle shape (default: sphere, uvsphere with --breakage)")
     p.add_argument("--resolution", type=_positive_int, default=_default(O, "resolution"),
-                   help="UV-sphere resolution (with --shape uvsphere or --breakage)")
+                   help="UV-sphere resolution (with --shape uvsphere or --breakage)" + _PRESET)
     p.add_argument("--stl", action="append", default=[],
                    help="the user's own chute mesh FILE (repeatable; none: the generated chute)")
     p.add_argument("--dt", type=float, default=_default(O, "dt"),
                    help="time step [s] (default: the largest the time-step check allows, at most 5e-6)")
-    p.add_argument("--dtype", choices=["float32", "float64"], default=_default(O, "dtype"), help=_DTYPE_HELP)
+    p.add_argument("--dtype", choices=["float32", "float64"], default=None, help=_DTYPE_HELP + _PRESET)
     p.add_argument("--seed", type=int, default=_default(O, "seed"), help=_SEED_HELP)
     p.add_argument("--out", default="chute.h5", help="HDF5 result file (docs/results_format.md)")
     p.add_argument("--png", default="chute.png",
@@ -324,14 +341,15 @@ def _add_chute(sub):
                         "and the outlet PSD chart beside it (NAME_psd.png)")
     _add_outputs(p, O)
     _add_checkpoint(p)
+    _add_accuracy(p)
     p.set_defaults(func=_run_chute)
 
 
 def _run_chute(args):
     from jaxbreak.scenes.chute import ChuteOptions, run_chute
 
-    _x64(args)
-    out = run_chute(ChuteOptions(mass_flow=args.mass_flow, duration=args.duration, shape=args.shape,
+    _x64(args, "chute")
+    out = run_chute(ChuteOptions(accuracy=args.accuracy, mass_flow=args.mass_flow, duration=args.duration, shape=args.shape,
                                  resolution=args.resolution, walls_stl=tuple(args.stl), dt=args.dt,
                                  dtype=args.dtype, seed=args.seed, breakage=args.breakage, levels=args.levels,
                                  model=args.model, frame_every=args.frame_every),
@@ -353,7 +371,7 @@ def _add_bench(sub):
     p.add_argument("--steps", type=_positive_int, default=_default(O, "steps"), help="time steps per repeat")
     p.add_argument("--shape", choices=["sphere", "fragment", "uvsphere"], default=_default(O, "shape"),
                    help="particle shape")
-    p.add_argument("--dtype", choices=["float32", "float64"], default=_default(O, "dtype"), help=_DTYPE_HELP)
+    p.add_argument("--dtype", choices=["float32", "float64"], default=None, help=_DTYPE_HELP + _PRESET)
     p.add_argument("--repeats", type=_positive_int, default=_default(O, "repeats"),
                    help="timed repeats (the median is reported)")
     p.add_argument("--json", action="store_true", help=_JSON_HELP)
@@ -388,8 +406,14 @@ def _run_export(args):
     return {"result": args.result, **export_result_vtk(args.result, args.vtk)}
 
 
-def _x64(args):
-    if getattr(args, "dtype", None) == "float64":
+def _x64(args, scene=None):
+    """float64 on when the command's dtype (given, or its accuracy preset's) is float64."""
+    dtype = getattr(args, "dtype", None)
+    if dtype is None and scene is not None:
+        from jaxbreak.scenes.accuracy import preset
+
+        dtype = preset(scene, args.accuracy).settings.get("dtype")
+    if dtype == "float64":
         import jax
         jax.config.update("jax_enable_x64", True)
 

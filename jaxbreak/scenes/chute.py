@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxbreak.core.files import check_outputs
+from jaxbreak.scenes.accuracy import preset_summary
 from jaxbreak.core.size_classes import size_class_bounds
 from jaxbreak.world import materials as mat
 from jaxbreak.world.flow import FeedSpec, ImpactSpec, OutletSpec
@@ -64,17 +65,19 @@ class ChuteOptions:
     belt_speed: float = 1.5           # m/s (both belts)
     drop_height: float = 1.6          # upper belt surface above the lower belt [m]
     shape: str | None = None          # sphere | uvsphere (None: uvsphere with breakage, else sphere)
-    resolution: int = 8
+    resolution: int | None = None     # None: the accuracy preset's (balanced: 8)
     stiffness: float = 1e6
-    dt: float | None = None
-    dtype: str = "float32"
+    dt: float | None = None           # None: dt_scale x the largest step the time-step check allows (<= 5e-6 s)
+    dt_scale: float | None = None     # None: the preset's (balanced: 1)
+    accuracy: str = "balanced"        # draft | balanced | fine (jaxbreak.scenes.accuracy)
+    dtype: str | None = None          # None: the preset's (balanced: float32)
     seed: int = 0
     walls_stl: tuple = ()             # the user's own chute meshes (replace the generated ones)
-    exact_polyhedra: bool = False
+    exact_polyhedra: bool | None = None   # None: the preset's (balanced: False, face-normal SAT)
     chunk_steps: int = 2000
     breakage: bool = False
     levels: int = 2
-    delay: int = 75                   # breakage delay [steps]
+    delay: int | None = None          # breakage delay [steps]; None: 75 / dt_scale (the preset's)
     model: str | None = None          # breakage model file (None: the embedded illustrative mix model)
     size_classes: tuple = CHUTE_CLASSES
     pattern_seed: int = 0
@@ -85,7 +88,11 @@ class ChuteOptions:
     frame_every: float | None = None  # [s] a frame (result file, VTK) on this clock; None: one per chunk
 
     def __post_init__(self):
+        from jaxbreak.scenes import accuracy
         from jaxbreak.scenes.impact25 import _check_frame_every
+
+        accuracy.check_accuracy(self.accuracy)
+        accuracy.apply(self, "chute")
 
         _check_frame_every(self.frame_every)
         if self.duration is None:
@@ -254,7 +261,7 @@ def chute_scene(opts: ChuteOptions):
                   domain=((-feed_length - 0.3, -1.0, -0.5), (3.5, 1.0, h + 1.5)))
     from jaxbreak.scenes.impact25 import auto_dt
 
-    scene = Scene(dt=auto_dt(kwargs, opts.dt), **kwargs)
+    scene = Scene(dt=auto_dt(kwargs, opts.dt, scale=opts.dt_scale), **kwargs)
     # the group (source mesh or wall) of every wall, in the wall table's order (planes, then patches)
     plane_groups = [g for g, w in zip(groups, walls) if w.kind == "plane"]
     mesh_groups = [g for g, w in zip(groups, walls) if w.kind == "mesh"]
@@ -384,7 +391,9 @@ def run_chute(opts: ChuteOptions, *, output: str | None = None, png: str | None 
     classes = list(scene.class_names)
     psd_out = _fractions(acc["class_mass_out_kg"])
     psd_in = _fractions(acc["class_mass_in_domain_kg"])
-    summary = {"scene": "chute", "mass_flow_kg_s": opts.mass_flow, "duration_s": opts.duration, "dt_s": scene.dt,
+    summary = {"scene": "chute", **preset_summary("chute", opts.accuracy), "resolution": opts.resolution,
+               "dt_scale": opts.dt_scale, "exact_polyhedra": opts.exact_polyhedra,
+               "mass_flow_kg_s": opts.mass_flow, "duration_s": opts.duration, "dt_s": scene.dt,
                "steps": n_steps, "shape": "uvsphere" if opts.polyhedra else "sphere", "dtype": opts.dtype,
                "breakage": opts.breakage, **extra,
                "mass_fed_kg": acc["mass_fed_kg"], "mass_out_kg": acc["mass_out_kg"],

@@ -26,6 +26,7 @@ from jaxbreak.core import quaternion as quat
 from jaxbreak.world.scene import Effects, Scene
 from jaxbreak.world.shapes import ShapeTemplate, from_mesh, sphere, uv_sphere
 from jaxbreak.runner import run_steps
+from jaxbreak.scenes.accuracy import preset_summary
 from jaxbreak.world.walls import plane
 
 __all__ = ["DropOptions", "drop_scene", "run_drop", "drop_record", "analytic_hooke", "analytic_hertz_peak"]
@@ -47,11 +48,12 @@ class DropOptions:
     rolling_friction: float = 0.0
     tension: bool = True
     dt: float | None = None
-    dtype: str = "float32"
+    dtype: str | None = None           # None: the accuracy preset's (balanced: float32)
     orientations: int = 1
     seed: int = 0
     gravity: bool = True
-    steps_per_contact: int = 1000
+    steps_per_contact: int | None = None   # None: the preset's (draft 100, balanced 1000, fine 4000)
+    accuracy: str = "balanced"         # draft | balanced | fine (jaxbreak.scenes.accuracy)
     angle: float | None = None                 # incidence from the normal [deg], [0, 90)
     tangential_velocity: float | None = None   # v_t along +x [m/s] (v_n = velocity)
     spin: float | None = None                  # ω about +y [rad/s]
@@ -78,6 +80,10 @@ class DropOptions:
     def __post_init__(self):
         from jaxbreak.core.devices import check_devices
         from jaxbreak.core.validation import finite_number
+        from jaxbreak.scenes import accuracy
+
+        accuracy.check_accuracy(self.accuracy)
+        accuracy.apply(self, "drop")
 
         check_devices(self.devices)
 
@@ -315,7 +321,8 @@ def _drop_summary(opts, scene, shape, m, per, n_steps):
     e = np.array([p["restitution"] for p in per])
     tc = np.array([p["contact_time"] for p in per])
     out = {
-        "scene": "drop", "shape": shape.name, "n_vertices": int(len(shape.vertices)),
+        "scene": "drop", **preset_summary("drop", opts.accuracy), "steps_per_contact": opts.steps_per_contact,
+        "shape": shape.name, "n_vertices": int(len(shape.vertices)),
         "diameter_m": opts.diameter, "density_kg_m3": opts.density, "mass_kg": m, "volume_m3": shape.volume,
         "velocity_m_s": opts.velocity, "specific_energy_J_per_kg": 0.5 * sum(v * v for v in opts.impact_velocity),
         "contact": opts.contact, "restitution_requested": opts.restitution, "dt_s": scene.dt, "steps": n_steps,

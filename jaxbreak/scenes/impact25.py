@@ -22,6 +22,7 @@ from jaxbreak.world.scene import Effects, Scene
 from jaxbreak.observables import psd_fractions, psd_record
 from jaxbreak.world.shapes import uv_sphere
 from jaxbreak.runner import simulate
+from jaxbreak.scenes.accuracy import preset_summary
 from jaxbreak.world.state import capacity_bucket, random_orientations
 from jaxbreak.world.walls import plane
 
@@ -40,15 +41,17 @@ class ImpactOptions:
     n_particles: int = 25
     diameter: float = 0.040
     density: float = 1455.0
-    resolution: int = 18
+    resolution: int | None = None       # None: the accuracy preset's (balanced: 18)
     levels: int = 1
-    delay: int = 75
+    delay: int | None = None            # breakage delay [steps]; None: 75 / dt_scale (the preset's)
     stiffness: float = 1e6
     dt: float | None = None
+    dt_scale: float | None = None       # dt = dt_scale x the automatic step; None: the preset's (balanced: 1)
+    accuracy: str = "balanced"          # draft | balanced | fine (jaxbreak.scenes.accuracy)
     seed: int = 0
     pattern_seed: int = 0
     explosion_offset: float = 0.0
-    dtype: str = "float32"
+    dtype: str | None = None            # None: the preset's (balanced: float32)
     capacity: int | None = None
     velocity_factor: float | None = None
     surface_energy: float | None = None
@@ -58,7 +61,10 @@ class ImpactOptions:
 
     def __post_init__(self):
         from jaxbreak.core.devices import check_devices
+        from jaxbreak.scenes import accuracy
 
+        accuracy.check_accuracy(self.accuracy)
+        accuracy.apply(self, "impact25")
         check_devices(self.devices)
         _check_frame_every(self.frame_every)
         for name in ("velocity", "diameter", "density", "stiffness"):
@@ -120,16 +126,19 @@ def _check_frame_every(value):
         raise ValueError(f"frame_every must be a positive number of seconds, got {value!r}")
 
 
-def auto_dt(kwargs, dt=None, cap=5e-6):
-    """The given dt, or the largest allowed by the scene's time-step check (at most ``cap``)."""
+def auto_dt(kwargs, dt=None, cap=5e-6, scale=1.0):
+    """The given dt, or ``scale`` x the largest allowed by the scene's time-step check (at
+    most ``cap``)."""
     if dt is not None:
         return dt
-    return min(cap, Scene(dt=1e-12, **kwargs).critical_time_step())
+    return (scale or 1.0) * min(cap, Scene(dt=1e-12, **kwargs).critical_time_step())
 
 
-def impact_scene(opts: ImpactOptions, *, library=None):
+def impact_scene(opts: ImpactOptions, *, library=None, walls=None, particle_contact: bool = False):
     """(scene, model, force-law source) for the options (the pattern-cache status is kept
-    as ``scene.pattern_cache``)."""
+    as ``scene.pattern_cache``).  ``walls``: planes instead of the plate alone (the hard-case
+    suite adds a ceiling); ``particle_contact``: fragments touch each other (off in the
+    paper's scene: the 25 particles are far apart)."""
     library, model, setup, source, cache_status = sinter_breakage(
         diameter=opts.diameter, density=opts.density, resolution=opts.resolution, size_classes=opts.size_classes,
         levels=opts.levels, pattern_seed=opts.pattern_seed, explosion_offset=opts.explosion_offset,
@@ -137,11 +146,12 @@ def impact_scene(opts: ImpactOptions, *, library=None):
         surface_energy=opts.surface_energy, library=library)
     sinter = dataclasses.replace(mat.SINTER, density=opts.density)
     kwargs = dict(shapes=library.templates, materials=[sinter, mat.STEEL], interactions=mat.SHATTER_INTERACTIONS,
-                  walls=[plane([0, 0, 0], [0, 0, 1], material=1, name="plate")],
-                  effects=Effects(gravity=True, walls=True, particle_contact=False, friction=True, breakage=True),
+                  walls=walls or [plane([0, 0, 0], [0, 0, 1], material=1, name="plate")],
+                  effects=Effects(gravity=True, walls=True, particle_contact=particle_contact, friction=True,
+                                  breakage=True),
                   law="hooke", stiffness=opts.stiffness, dtype=opts.dtype, class_names=library.size_classes,
                   breakage=setup)
-    scene = Scene(dt=auto_dt(kwargs, opts.dt), **kwargs)
+    scene = Scene(dt=auto_dt(kwargs, opts.dt, scale=opts.dt_scale), **kwargs)
     scene.pattern_cache = cache_status
     return scene, model, source
 
@@ -184,7 +194,9 @@ def run_impact(opts: ImpactOptions, *, library=None, return_states: bool = False
               for r in range(opts.replicates)]
     batch = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
     capacity = "auto" if opts.capacity is None else int(opts.capacity)
-    chunk = chunk_steps or max(math.ceil(n_steps / 4), 1)   # four chunks (the last one up to 3 steps shorter)
+    chunk = chunk_steps or max(math.ceil(n_steps / 4), 1)
+    if chunk_steps is None:     # four whole chunks (up to 3 steps more): one compiled chunk length, not two
+        n_steps = 4 * chunk
     res = simulate(scene, batch, n_steps, chunk_steps=chunk, record=psd_record,
                    capacity=capacity, initial_capacity=initial, devices=opts.devices,
                    **frame_options(opts.frame_every, scene.dt, None if vtk is None else chunk))
@@ -200,7 +212,8 @@ def run_impact(opts: ImpactOptions, *, library=None, return_states: bool = False
         "n_particles": n, "replicates": opts.replicates, "particle_mass_kg": parent.mass(opts.density),
         "dt_s": scene.dt, "steps": n_steps, "capacity": capacity, "initial_capacity": initial,
         "expected_fragments_per_particle": expected, "capacity_reallocations": res.reallocations,
-        "dtype": opts.dtype, "levels": opts.levels, "devices": res.devices,
+        "dtype": opts.dtype, "levels": opts.levels, "devices": res.devices, "resolution": opts.resolution,
+        "dt_scale": opts.dt_scale, **preset_summary("impact25", opts.accuracy),
         "patterns_s": patterns_s, "pattern_cache": scene.pattern_cache, "compile_s": res.timings["compile_s"], "run_s": res.timings["run_s"],
         "compiles": res.timings["compiles"],
         "breakage_delay_steps": opts.delay, "stiffness_N_per_m": opts.stiffness,

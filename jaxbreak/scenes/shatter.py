@@ -25,6 +25,7 @@ from jaxbreak.observables import psd_fractions, psd_record
 from jaxbreak.world.shapes import uv_sphere
 from jaxbreak.world.state import capacity_bucket
 from jaxbreak.runner import simulate
+from jaxbreak.scenes.accuracy import preset_summary
 from jaxbreak.world.walls import plane
 from jaxbreak.scenes.impact25 import DEFAULT_CLASSES, auto_dt, frame_options, sinter_breakage
 
@@ -38,26 +39,32 @@ class ShatterOptions:
     duration: float = 0.05            # simulated time after the first impact [s]
     diameter: float = 0.040
     density: float = 1455.0
-    resolution: int = 8
+    resolution: int | None = None     # None: the accuracy preset's (balanced: 8)
     breakage: bool = True
     particle_contact: bool = True
     levels: int = 1
-    delay: int = 75
+    delay: int | None = None          # breakage delay [steps]; None: 75 / dt_scale (the preset's)
     stiffness: float = 1e6
-    dt: float | None = None          # None: the largest step the time-step check allows (<= 5e-6 s, the paper's)
-    dtype: str = "float32"
+    dt: float | None = None          # None: dt_scale x the largest step the time-step check allows (<= 5e-6 s, the paper's)
+    dt_scale: float | None = None     # None: the preset's (balanced: 1)
+    accuracy: str = "balanced"        # draft | balanced | fine (jaxbreak.scenes.accuracy)
+    dtype: str | None = None          # None: the preset's (balanced: float32)
     seed: int = 0
     model: str | None = None
     capacity: int | None = None
     plate_half_width: float = 0.5
     size_classes: tuple = DEFAULT_CLASSES
     chunk_steps: int = 1000
-    exact_polyhedra: bool = False
+    exact_polyhedra: bool | None = None   # None: the preset's (balanced: False, face-normal SAT)
     explosion_offset: float = 0.0     # [m]; negative: fragments start overlapping (§3.3)
     frame_every: float | None = None  # [s] a frame (result file, VTK) on this clock; None: one per chunk
 
     def __post_init__(self):
+        from jaxbreak.scenes import accuracy
         from jaxbreak.scenes.impact25 import _check_frame_every
+
+        accuracy.check_accuracy(self.accuracy)
+        accuracy.apply(self, "shatter")
 
         _check_frame_every(self.frame_every)
         for name in ("height", "duration", "diameter", "density", "stiffness", "plate_half_width"):
@@ -101,7 +108,7 @@ def shatter_scene(opts: ShatterOptions):
                                                 size_class=opts.size_classes[0])],
                       effects=effects, class_names=tuple(opts.size_classes))
         extra = {}
-    return Scene(dt=auto_dt(kwargs, opts.dt), **kwargs), extra
+    return Scene(dt=auto_dt(kwargs, opts.dt, scale=opts.dt_scale), **kwargs), extra
 
 
 def _charge(opts: ShatterOptions, rng):
@@ -149,7 +156,8 @@ def run_shatter(opts: ShatterOptions, *, output: str | None = None, png: str | N
     state = scene.make_state(capacity=capacity, position=pos, velocity=[0, 0, -v_impact],
                              orientation=random_np(rng, n), seed=opts.seed)
     n_steps = int(math.ceil(opts.duration / scene.dt))
-    summary = {"scene": "shatter", "n_particles": n, "drop_height_m": opts.height,
+    summary = {"scene": "shatter", **preset_summary("shatter", opts.accuracy),
+               "dt_scale": opts.dt_scale, "exact_polyhedra": opts.exact_polyhedra, "n_particles": n, "drop_height_m": opts.height,
                "impact_velocity_m_s": v_impact, "specific_energy_J_per_kg": 0.5 * v_impact**2,
                "dt_s": scene.dt, "steps": n_steps, "duration_s": opts.duration,
                "dtype": opts.dtype, "breakage": opts.breakage, "particle_contact": opts.particle_contact,

@@ -101,6 +101,8 @@ CLI_CASES = {
     "impact25 model no classes": (J, ["impact25", "--model", "{no_classes.json}"], "size_classes"),
     "impact25 model p<0": (J, ["impact25", "--model", "{prob_neg.json}"], "probabilities"),
     "impact25 offset": (J, ["impact25", "--offset", "1"], "explosion_offset"),
+    "impact25 accuracy": (J, ["impact25", "--accuracy", "best"], "--accuracy"),
+    "chute accuracy": (J, ["chute", "--accuracy", "exact"], "--accuracy"),
     "shatter height": (J, ["shatter", "--height", "-1"], "height"),
     "shatter duration": (J, ["shatter", "--duration", "0"], "duration"),
     "shatter particles huge": (J, ["shatter", "--particles", "100000000"], "n_particles"),

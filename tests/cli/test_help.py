@@ -53,12 +53,15 @@ def test_command_line_defaults_are_the_options_dataclasses_defaults():
     parser = build_parser()
     shatter = parser.parse_args(["shatter"])
     assert shatter.duration == ShatterOptions().duration == 0.05       # one source (was 0.01 on the CLI)
-    assert (shatter.particles, shatter.height, shatter.resolution) == (ShatterOptions().n_particles,
-                                                                        ShatterOptions().height,
-                                                                        ShatterOptions().resolution)
+    assert (shatter.particles, shatter.height) == (ShatterOptions().n_particles, ShatterOptions().height)
+    # the accuracy preset's settings: the CLI passes None, the options resolve it from the preset
+    assert shatter.resolution is None and shatter.accuracy == "balanced"
+    assert ShatterOptions(resolution=shatter.resolution, accuracy=shatter.accuracy).resolution == \
+        ShatterOptions().resolution == 8
     impact = parser.parse_args(["impact25"])
-    assert (impact.velocity, impact.particles, impact.delay, impact.offset) == (
-        ImpactOptions().velocity, ImpactOptions().n_particles, ImpactOptions().delay, ImpactOptions().explosion_offset)
+    assert (impact.velocity, impact.particles, impact.offset) == (
+        ImpactOptions().velocity, ImpactOptions().n_particles, ImpactOptions().explosion_offset)
+    assert impact.delay is None and ImpactOptions(delay=impact.delay).delay == ImpactOptions().delay == 75
     drop = parser.parse_args(["drop"])
     assert (drop.velocity, drop.restitution, drop.friction) == (DropOptions().velocity, DropOptions().restitution,
                                                                DropOptions().friction)

@@ -71,10 +71,15 @@ def test_cli_drop_json_reports_contact_parameters():
     import subprocess
     import sys
 
-    res = subprocess.run([sys.executable, "-m", "jaxbreak", "drop", "--velocity", "3", "--json"],
+    res = subprocess.run([sys.executable, "-m", "jaxbreak", "drop", "--velocity", "3", "--accuracy", "fine", "--json"],
                          capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     out = json.loads(res.stdout)
+    # the preset's settings reached the run (float64 switched on before anything compiled)
+    assert (out["accuracy_preset"], out["steps_per_contact"], out["dtype"]) == ("fine", 4000, "float64")
+    t_undamped = math.pi * math.sqrt(out["mass_kg"] / out["normal_stiffness_N_per_m"])
+    assert out["dt_s"] == pytest.approx(t_undamped / 4000, rel=1e-9)
+    assert "expected_psd_error" in out
     for key in ("max_compressive_force_N", "restitution", "contact_time_s", "specific_energy_J_per_kg",
                 "normal_stiffness_N_per_m", "damping_ratio"):
         assert key in out

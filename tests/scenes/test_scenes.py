@@ -55,20 +55,8 @@ def three_class_model(tmp_path):
     return str(path)
 
 
-@pytest.mark.slow
-def test_overlapping_fragments_stay_finite(tmp_path):
-    """Negative explosion offset (fragments start overlapping, pushed apart by the pair
-    contacts) in float32: finite, no particle lost, energy bounded."""
-    opts = ShatterOptions(n_particles=6, height=3.8, resolution=4, breakage=True, dtype="float32",
-                          duration=0.0016, model=three_class_model(tmp_path), size_classes=("25-40", "16-25", "10-16"),
-                          chunk_steps=263, explosion_offset=-0.0005)   # 526 steps: two equal chunks, one compile
-    out = run_shatter(opts)
-    res = out["_result"]
-    assert out["n_breakage_events"] >= 1
-    alive = np.asarray(res.state.alive)
-    assert np.all(np.isfinite(np.asarray(res.state.position)[alive]))
-    assert out["kinetic_energy_max_J"] < 3 * res.records["kinetic_energy"][0]
-    assert out["mass_final_kg"] == pytest.approx(out["mass_initial_kg"], rel=1e-6)
+# Fragments starting overlapped (negative explosion offset, pair contacts on) are a case of the
+# hard-case suite (jaxbreak.scenes.hard_cases, tests/step/test_hard_cases.py).
 
 
 @pytest.mark.slow

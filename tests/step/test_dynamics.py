@@ -7,11 +7,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxbreak.physics import laws
 from jaxbreak.world import materials as mat
 from jaxbreak.core import quaternion as quat
 from jaxbreak.world.scene import Effects, Scene
-from jaxbreak.scenes.drop import DropOptions, drop_scene, run_drop
+from jaxbreak.scenes.drop import DropOptions, drop_scene
 from jaxbreak.world.shapes import box, convex_polyhedron, sphere, uv_sphere
 from jaxbreak.observables import kinetic_energy
 from jaxbreak.step import make_step
@@ -76,47 +75,8 @@ def test_uv_sphere_volume_and_mass():
     assert s.mass(1455.0) == pytest.approx(0.047, rel=0.03)
 
 
-TETRA = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1.0]]) * 0.03
-
-
-def _orientation_pointing_down(shape, direction_body):
-    """Quaternion turning body vector ``direction_body`` to world −z."""
-    a = direction_body / np.linalg.norm(direction_body)
-    b = np.array([0, 0, -1.0])
-    axis = np.cross(a, b)
-    s = np.linalg.norm(axis)
-    angle = math.atan2(s, a @ b)
-    axis = axis / s if s > 1e-12 else np.array([1.0, 0, 0])
-    return np.concatenate([[math.cos(angle / 2)], math.sin(angle / 2) * axis])
-
-
-@pytest.mark.parametrize("feature", ["vertex", "edge"])
-def test_tetrahedron_lands_vertex_or_edge_first(feature, dtype):
-    tet = convex_polyhedron(TETRA, name="tet")
-    v = tet.vertices
-    target = v[np.argmax(np.linalg.norm(v, axis=1))] if feature == "vertex" else \
-        0.5 * (v[0] + v[1])
-    q = _orientation_pointing_down(tet, target)
-    opts = DropOptions(shape="tet", velocity=10.0, dtype=dtype, restitution=0.43, friction=0.5)
-    scene = drop_scene(opts, tet)
-    z0 = float(-(tet.vertices @ np.asarray(quat.to_matrix(q)).T)[:, 2].min()) + 1e-4
-    state = scene.make_state(capacity=1, position=[[0, 0, z0]], velocity=[[0, 0, -10.0]], orientation=q[None])
-    final, _, rec = run_steps(scene.step_config(), scene.params(), state, 4000, record=record_z)
-    ke = np.asarray(rec["ke"])
-    assert np.all(np.isfinite(ke)) and int(final.errors) == 0
-    assert ke.max() <= ke[0] * (1 + 1e-3)       # no energy gain from the impact
-    assert np.asarray(rec["c"]).max() >= 1
-    assert ke[-1] < ke[0]
-
-
-def test_fast_impact_stays_finite_and_bounded(dtype):
-    """30 m/s onto the plate: finite, peak force within the sphere's analytic bound."""
-    for shape in ("sphere", "uvsphere"):
-        out = run_drop(DropOptions(shape=shape, velocity=30.0, dtype=dtype, resolution=12))
-        assert out["complete"] and math.isfinite(out["max_compressive_force_N"])
-        peak = 30.0 * math.sqrt(out["normal_stiffness_N_per_m"] * out["mass_kg"]) * laws.hooke_peak_force_factor(out["damping_ratio"])
-        assert out["max_compressive_force_N"] <= 1.05 * peak
-        assert 0 < out["restitution"] <= 1.0
+# Vertex- and edge-first landings and 30 m/s impacts of polyhedra are cases of the hard-case
+# suite (jaxbreak.scenes.hard_cases, tests/step/test_hard_cases.py).
 
 
 def test_polyhedron_resting_on_plate_for_one_second(dtype):
