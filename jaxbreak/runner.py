@@ -23,7 +23,7 @@ import numpy as np
 from jaxbreak.broadphase.contact_lists import (allocate_pairs, overflowed, pair_capacity_for, reallocate_pairs,
                                               resize_pairs, wall_capacity_for)
 from jaxbreak.core.devices import batch_compiler_options, batch_sharding, check_devices
-from jaxbreak.core.errors import NONFINITE, ErrorCode, describe_errors
+from jaxbreak.core.errors import LIST_OVERFLOW, NONFINITE, RETRYABLE, ErrorCode, describe_errors
 from jaxbreak.core.progress import Progress, note
 from jaxbreak.core.validation import format_bytes, memory_limit, resolve_capacity
 from jaxbreak.io.results import write_result
@@ -354,6 +354,7 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
                          frames=frames, done=done, k=k, reallocations=reallocations, window=slots.window)
 
     t_start = time.perf_counter()
+    retried_nonfinite = False     # this chunk was re-run after a non-finite state with a capacity overflow
     while done < n_steps:
         n = min(chunk_steps if frame_every is None else interval[starts.index(done % frame_every)], n_steps - done)
         if layout is not None:
@@ -366,7 +367,15 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
         timings["run_s"] = timings.get("run_s", 0.0) + time.perf_counter() - t0
         state_errors = _bits(new_state.errors)
         list_errors = 0 if new_pairs is None else _bits(new_pairs.nbrs.error)
-        if (state_errors | list_errors) & NONFINITE:
+        capacity_bits = state_errors & ~_bits(state.errors) & (RETRYABLE & ~LIST_OVERFLOW)
+        nonfinite = (state_errors | list_errors) & NONFINITE
+        if nonfinite and capacity_bits and not retried_nonfinite:
+            # A capacity ran out in the same chunk: the contacts it dropped (a fragment missing
+            # from a full wall list reaches the wall deep inside it) can be what blew the state
+            # up.  Grow and re-run once; a state that blows up again with room is a blow-up.
+            retried_nonfinite = True
+            nonfinite = 0
+        if nonfinite:
             # non-finite first: growing a capacity cannot help a blown-up state
             if throw:
                 fail(f"step {int(np.max(new_state.step))}: {describe_errors((state_errors | list_errors) & NONFINITE)}")
@@ -375,7 +384,7 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
             done += n
             frames.append(_frame(state))
             break
-        new_bits = state_errors & ~_bits(state.errors)
+        new_bits = state_errors & ~_bits(state.errors) & ~NONFINITE
         # Every list that overflowed is grown before ONE re-run of the chunk (a breaking
         # charge overflows walls, neighbours and pair classes together: one compile, not three).
         # Nothing is lost silently: the chunk runs again from its start.
@@ -423,6 +432,7 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
             reallocations += 1
             continue
         state, pairs = new_state, new_pairs
+        retried_nonfinite = False
         errors = _bits(state.errors)
         records.append(jax.tree_util.tree_map(np.asarray, rec))
         done += n

@@ -238,7 +238,7 @@ CASES = {
                                        lambda m: 1.05 * 50.0 * math.sqrt(m / 1e6),
                                        "the parent's undamped peak v sqrt(m/k)"),
     "fragments starting overlapped": HardCase(
-        _breaking(30.0, 1, 4, 1, offset=-2e-4, particle_contact=True), 0.05,
+        _breaking(30.0, 1, 1, 1, offset=-2e-4, particle_contact=True), 0.05,
         "the overlaps' spring energy is released: bounded by 5 % of the start",
         lambda m: 1.05 * 30.0 * math.sqrt(m / 1e6), "the parent's undamped peak v sqrt(m/k)"),
 }

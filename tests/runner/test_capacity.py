@@ -23,7 +23,7 @@ N = 4
 FIELDS = ("position", "velocity", "orientation", "angular_velocity", "mass", "shape_id", "alive", "level", "key")
 
 
-def _setup(dtype, velocity=12.0, replicates=None):
+def _setup(dtype, velocity=15.0, replicates=None):
     opts = ImpactOptions(velocity=velocity, n_particles=N, resolution=6, dtype=dtype, delay=20)
     scene, _, _ = impact_scene(opts)
     r = scene.shapes[0].radius

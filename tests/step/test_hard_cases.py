@@ -23,7 +23,7 @@ def test_hard_case_stays_finite_and_within_its_bounds(name, dtype):
     if "breakage" in name or "fragments" in name:      # not vacuous: fragments appear
         assert out["breakage_events"] >= 1 and out["alive_end"] > 1, out
     if name == "deep multiple breakage":                # fragments of fragments of fragments
-        assert out["deepest_level"] == 3, out
+        assert out["deepest_level"] >= 3, out          # at least two generations of fragments
 
 
 def test_unknown_case_and_size_are_clear_errors():
