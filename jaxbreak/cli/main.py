@@ -371,7 +371,7 @@ def _add_bench(sub):
     p.add_argument("--steps", type=_positive_int, default=_default(O, "steps"), help="time steps per repeat")
     p.add_argument("--shape", choices=["sphere", "fragment", "uvsphere"], default=_default(O, "shape"),
                    help="particle shape")
-    p.add_argument("--dtype", choices=["float32", "float64"], default=None, help=_DTYPE_HELP + _PRESET)
+    p.add_argument("--dtype", choices=["float32", "float64"], default=_default(O, "dtype"), help=_DTYPE_HELP)
     p.add_argument("--repeats", type=_positive_int, default=_default(O, "repeats"),
                    help="timed repeats (the median is reported)")
     p.add_argument("--json", action="store_true", help=_JSON_HELP)

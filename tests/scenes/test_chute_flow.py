@@ -65,7 +65,7 @@ def test_mass_balance_with_breakage(setup):
     parents = tuple(initial_shapes(setup.library))
     feed = FeedSpec(mass_flow=5.0, region=((-0.1, -0.1, 0.05), (0.1, 0.1, 0.16)), shape_ids=parents,
                     mass_fractions=tuple(TABLE5_CHUTE[d] for d in (0.05, 0.04, 0.025)), velocity=(5.0, 0, -9.0),
-                    seed=2, stop=0.06)
+                    seed=3, stop=0.06)   # a feed whose fragments break again within the 0.2 s (multiple breakage)
     scene = Scene(shapes=shapes, materials=[mat.SINTER_CONVEYING, mat.STEEL_CONVEYING],
                   interactions=mat.CONVEYING_INTERACTIONS, walls=[plane([0, 0, 0], [0, 0, 1], material=1, name="plate")],
                   effects=Effects(gravity=True, walls=True, friction=True, breakage=True, feed=True, outlet=True,
