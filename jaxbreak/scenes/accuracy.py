@@ -47,6 +47,17 @@ class AccuracyPreset:
 # The figures: benchmarks/bench_accuracy_study.py on the 2-core CPU sandbox (docs/benchmarks.md).
 _STUDY = "benchmarks/bench_accuracy_study.py: impact25, 10 m/s, 25 particles x 24 replicates, paired"
 _NOT_YET = "not measured yet (the study has no row for this scene)"
+
+# shatter and chute: the same polyhedral bulk settings (one table serves both scenes)
+_BULK = {
+    "draft": AccuracyPreset({"dt_scale": 1.0, "resolution": 6, "dtype": "float32", "exact_polyhedra": False},
+                            None, None, _NOT_YET),
+    "balanced": AccuracyPreset({"dt_scale": 1.0, "resolution": 8, "dtype": "float32", "exact_polyhedra": False},
+                               None, None, _NOT_YET),
+    "fine": AccuracyPreset({"dt_scale": 0.5, "resolution": 12, "dtype": "float64", "exact_polyhedra": True},
+                           0.0, 1.0, "the reference"),
+}
+
 _TABLE = {
     # impact25 at 10 m/s, 25 particles x 24 replicates (2026-12-16): draft 0.0033 (95 % upper
     # 0.0079) at 0.11 of fine's time, balanced 0.0017 (0.0049) at 0.17; resolution 6 was
@@ -59,22 +70,8 @@ _TABLE = {
         "fine": AccuracyPreset({"dt_scale": 0.25, "resolution": 18, "dtype": "float64"}, 0.0, 1.0,
                                "the reference of " + _STUDY),
     },
-    "shatter": {
-        "draft": AccuracyPreset({"dt_scale": 1.0, "resolution": 6, "dtype": "float32", "exact_polyhedra": False},
-                                None, None, _NOT_YET),
-        "balanced": AccuracyPreset({"dt_scale": 1.0, "resolution": 8, "dtype": "float32", "exact_polyhedra": False},
-                                   None, None, _NOT_YET),
-        "fine": AccuracyPreset({"dt_scale": 0.5, "resolution": 12, "dtype": "float64", "exact_polyhedra": True},
-                               0.0, 1.0, "the reference"),
-    },
-    "chute": {
-        "draft": AccuracyPreset({"dt_scale": 1.0, "resolution": 6, "dtype": "float32", "exact_polyhedra": False},
-                                None, None, _NOT_YET),
-        "balanced": AccuracyPreset({"dt_scale": 1.0, "resolution": 8, "dtype": "float32", "exact_polyhedra": False},
-                                   None, None, _NOT_YET),
-        "fine": AccuracyPreset({"dt_scale": 0.5, "resolution": 12, "dtype": "float64", "exact_polyhedra": True},
-                               0.0, 1.0, "the reference"),
-    },
+    "shatter": _BULK,
+    "chute": _BULK,
     "drop": {   # a single drop has no PSD: its figures are the restitution/peak-force errors (bench_accuracy)
         "draft": AccuracyPreset({"steps_per_contact": 100, "dtype": "float32"}, None, None, "no PSD"),
         "balanced": AccuracyPreset({"steps_per_contact": 1000, "dtype": "float32"}, None, None, "no PSD"),
