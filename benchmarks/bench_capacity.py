@@ -142,11 +142,11 @@ def part_d(n=40, steps=800):
             "reallocations": res.reallocations}
 
 
-def _command(args, env, timeout):
+def _command(args, env, timeout, cwd=None):
     t0 = time.perf_counter()
     try:
         out = subprocess.run([sys.executable, "-m", "jaxbreak", *args, "--json"], capture_output=True, text=True,
-                             env=env, timeout=timeout)
+                             env=env, timeout=timeout, cwd=cwd)
     except subprocess.TimeoutExpired:
         return {"wall_s": time.perf_counter() - t0, "timeout": True}
     wall = time.perf_counter() - t0
@@ -178,7 +178,7 @@ def part_c(shatter_timeout, only=None):
             if temp == "cold" and name != "impact25 --replicates 40":
                 import shutil
                 shutil.rmtree(cache, ignore_errors=True)
-            rows[(name, temp)] = _command(args, env, timeout)
+            rows[(name, temp)] = _command(args, env, timeout, cwd=out)   # impact25 writes its picture there
             print(name, temp, rows[(name, temp)], flush=True)
     return rows
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import os
 import sys
 
 __all__ = ["main"]
@@ -186,15 +187,39 @@ def _add_impact25(sub):
                    help="fixed number of particle slots (default: grown on demand from the expected fragments)")
     p.add_argument("--out", default=None, help="write the summary JSON here (atomically)")
     p.add_argument("--png", default=None, metavar="FILE",
-                   help="PSD bar chart: mass fraction per size class, mean ± std over replicates, the model beside it")
+                   help="PSD bar chart: mass fraction per size class, mean ± std over replicates, the model beside "
+                        f"it (default: next to --out as NAME{_IMPACT_PNG_SUFFIX}, else ./{_IMPACT_PNG})")
+    p.add_argument("--no-png", action="store_true", help="write no PSD picture")
     _add_outputs(p, O)
     _add_accuracy(p)
     p.set_defaults(func=_run_impact25)
 
 
+#: impact25 draws its PSD on its defaults: here, or next to the summary (--out)
+_IMPACT_PNG = "impact25_psd.png"
+_IMPACT_PNG_SUFFIX = "_psd.png"
+
+
+def impact25_png(args) -> str | None:
+    """The PSD picture impact25 writes: ``--png``; else next to ``--out`` (``run.json`` ->
+    ``run_psd.png``); else ``impact25_psd.png`` in the working folder; None with ``--no-png``."""
+    if args.no_png:
+        if args.png is not None:
+            raise ValueError("--png and --no-png: choose one")
+        return None
+    if args.png is not None:
+        return args.png
+    if args.out:
+        return os.path.splitext(args.out)[0] + _IMPACT_PNG_SUFFIX
+    return _IMPACT_PNG
+
+
 def _run_impact25(args):
+    from jaxbreak.core.files import check_outputs
     from jaxbreak.scenes.impact25 import ImpactOptions, run_impact
 
+    png = impact25_png(args)
+    check_outputs([("--png", png)])    # the default picture's folder too, before any work
     _x64(args, "impact25")
     out = run_impact(ImpactOptions(
         accuracy=args.accuracy, velocity=args.velocity, replicates=args.replicates, model=args.model, n_particles=args.particles,
@@ -203,7 +228,7 @@ def _run_impact25(args):
         frame_every=args.frame_every, devices=args.devices), vtk=args.vtk)
     from jaxbreak.cli.output import write_psd_outputs
 
-    out.update(write_psd_outputs(out, png=args.png, csv=args.csv, title=f"impact25, v = {args.velocity:g} m/s"))
+    out.update(write_psd_outputs(out, png=png, csv=args.csv, title=f"impact25, v = {args.velocity:g} m/s"))
     if args.out:
         from jaxbreak.io.results import write_json
         write_json(args.out, out)

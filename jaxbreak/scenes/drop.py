@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import time
 
 import jax
 import jax.numpy as jnp
@@ -241,23 +242,37 @@ def run_drop(opts: DropOptions, *, shape: ShapeTemplate | None = None, return_re
                                orientation=q[None], seed=opts.seed)
               for q in qs]
     batch = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
-    import time
 
     from jaxbreak.core.devices import batch_compiler_options, batch_sharding
 
     layout = batch_sharding(n, opts.devices)
 
     record = drop_pose_record if vtk is not None else drop_oblique_record if opts.oblique else drop_record
-    fn = _batched_drop(scene.step_config(), n_steps, record)
+    n_chunks, chunk = _drop_chunks(n_steps)
+    fn = _batched_drop(scene.step_config(), chunk, record)
     params = scene.params()
-    from jaxbreak.core.progress import note
+    from jaxbreak.core.progress import Progress, note
 
-    note(f"compiling the drop test ({n} orientation{'s' if n > 1 else ''} vmapped, {n_steps} steps) ...")
+    note(f"compiling the drop test ({n} orientation{'s' if n > 1 else ''} vmapped, {n_steps} steps"
+         f" in {n_chunks} chunk{'s' if n_chunks > 1 else ''}) ...")
     t0 = time.perf_counter()
     placed = layout.shard(batch)                 # padded to a multiple of the devices, each its members
     exe = fn.lower(params, placed).compile(batch_compiler_options())   # compiled apart from the run
     t1 = time.perf_counter()
-    rec = layout.unpad(jax.tree_util.tree_map(np.asarray, layout.fetch(exe(params, placed))))
+    # the batch runs in equal chunks so that a bar can show its progress; the records of the
+    # steps past n_steps (the last chunk's tail) are cut: a step's record does not depend on
+    # later steps, so the result equals one call of n_steps (tests/scenes/test_drop.py)
+    bar = Progress(n_chunks * chunk, desc="jaxbreak drop")
+    parts = []
+    try:
+        for _ in range(n_chunks):
+            placed, part = exe(params, placed)
+            parts.append(jax.tree_util.tree_map(np.asarray, layout.fetch(part)))
+            bar.update(chunk)
+    finally:
+        bar.close()
+    rec = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=1)[:, :n_steps], *parts)
+    rec = layout.unpad(rec)
     t2 = time.perf_counter()
     compute_s = t2 - t0
     per = [_summarise(rec["cf"][i], rec["vz"][i], rec["contacts"][i], scene.dt, opts.normal_velocity)
@@ -278,11 +293,27 @@ def run_drop(opts: DropOptions, *, shape: ShapeTemplate | None = None, return_re
     return summary
 
 
+#: a drop batch runs in chunks of at least this many steps (a bar per chunk; fewer calls cost
+#: less dispatch), at most :data:`_MAX_DROP_CHUNKS` of them
+_MIN_DROP_CHUNK = 512
+_MAX_DROP_CHUNKS = 20
+
+
+def _drop_chunks(n_steps: int) -> tuple[int, int]:
+    """(number of chunks, steps per chunk) covering ``n_steps`` with equal chunks (one compile)."""
+    n_chunks = max(1, min(_MAX_DROP_CHUNKS, n_steps // _MIN_DROP_CHUNK))
+    return n_chunks, -(-n_steps // n_chunks)
+
+
 @functools.lru_cache(maxsize=32)
 def _batched_drop(cfg, n_steps, record=drop_record):
-    """One compiled, vmapped drop run per (step config, length, record): reused across calls."""
-    return jax.jit(jax.vmap(lambda params, state: run_steps(cfg, params, state, n_steps, record=record)[2],
-                            in_axes=(None, 0)))
+    """One compiled, vmapped chunk of ``n_steps`` drop steps per (step config, length, record),
+    reused across calls: (params, states) -> (states, records)."""
+    def chunk(params, state):
+        state, _, records = run_steps(cfg, params, state, n_steps, record=record)
+        return state, records
+
+    return jax.jit(jax.vmap(chunk, in_axes=(None, 0)))
 
 
 def _oblique_summary(opts, shape, rec, n):

@@ -39,3 +39,32 @@ def test_psd_chart_and_csv_are_written(tmp_path):
     assert psd_png_beside("out/shatter.png") == "out/shatter_psd.png"
     with pytest.raises(ValueError, match="--csv"):
         write_psd_outputs({"scene": "shatter"}, csv=str(tmp_path / "x.csv"))
+
+
+def test_impact25_draws_its_psd_on_its_defaults(tmp_path, monkeypatch, capsys):
+    """impact25 writes its picture without being asked: in the working folder, or next to
+    --out; --png moves it, --no-png drops it (the scene itself replaced by a canned summary:
+    this tests the command line's wiring)."""
+    import json
+
+    from jaxbreak.cli.main import main
+    from jaxbreak.scenes import impact25
+
+    monkeypatch.setattr(impact25, "run_impact", lambda opts, vtk=None: dict(IMPACT))
+    monkeypatch.chdir(tmp_path)
+    png = b"\x89PNG\r\n\x1a\n"
+    assert main(["impact25", "--quiet"]) == 0
+    assert (tmp_path / "impact25_psd.png").read_bytes()[:8] == png
+    assert "impact25_psd.png" in capsys.readouterr().out
+    (tmp_path / "impact25_psd.png").unlink()
+    assert main(["impact25", "--quiet", "--json", "--out", "run.json"]) == 0
+    assert json.loads(capsys.readouterr().out)["psd_png"] == "run_psd.png"
+    assert (tmp_path / "run_psd.png").read_bytes()[:8] == png
+    assert json.load(open(tmp_path / "run.json"))["psd_png"] == "run_psd.png"
+    assert main(["impact25", "--quiet", "--no-png", "--out", "b.json"]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["b.json", "run.json", "run_psd.png"]
+    capsys.readouterr()
+    assert main(["impact25", "--no-png", "--png", "x.png"]) == 1
+    assert "--no-png" in capsys.readouterr().err
+    assert main(["impact25", "--png", str(tmp_path / "no" / "x.png")]) == 1
+    assert "--png" in capsys.readouterr().err and not (tmp_path / "no").exists()

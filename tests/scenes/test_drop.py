@@ -100,3 +100,28 @@ def test_cli_bad_input_one_line_no_traceback(args, word):
     assert res.returncode != 0
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and word in lines[0] and "Traceback" not in res.stderr
+
+
+def test_chunked_batch_equals_one_call_and_shows_progress(monkeypatch, capsys):
+    """A vmapped drop batch runs in chunks (so that a bar can show it): the records equal
+    those of one call over all steps, bitwise; the bar counts every step."""
+    from jaxbreak.core import progress
+    from jaxbreak.scenes import drop
+
+    opts = DropOptions(shape="uvsphere", resolution=6, orientations=3, velocity=4.0, seed=2)
+    with monkeypatch.context() as m:
+        m.setattr(drop, "_MAX_DROP_CHUNKS", 1)
+        one, rec_one = run_drop(opts, return_records=True)
+        n_steps = rec_one["cf"].shape[1]
+        assert drop._drop_chunks(n_steps)[0] == 1          # the reference is one call
+    monkeypatch.setattr(drop, "_MIN_DROP_CHUNK", max(1, n_steps // 7))
+    monkeypatch.setattr(progress, "AUTO_AFTER_S", 0.0)
+    assert drop._drop_chunks(n_steps)[0] == 7
+    chunked, rec = run_drop(opts, return_records=True)
+    assert rec.keys() == rec_one.keys()
+    for name in rec:
+        np.testing.assert_array_equal(rec[name], rec_one[name], err_msg=name)
+    assert chunked["max_compressive_force_N"] == one["max_compressive_force_N"]
+    err = capsys.readouterr().err
+    assert "7 chunks" in err and "jaxbreak drop" in err
+    assert f"{7 * drop._drop_chunks(n_steps)[1]}/{7 * drop._drop_chunks(n_steps)[1]}" in err
