@@ -130,6 +130,8 @@ def part_d(n=40, steps=800):
         "walls": timed(lambda p, s, pr: wall_stage(cfg, p, s, particle_geometry(cfg, p, s), pr,
                                                    Forces.zeros(s))[0].force, params, st, pairs),
         "pairs by size class": timed(pairs_only(cfg), params, st, pairs),
+        "pairs by size class, no facing-face test": timed(pairs_only(dataclasses.replace(cfg, sat_capacity=None)),
+                                                          params, st, pairs),
         "pairs, one padded table": timed(pairs_only(padded), params, st, pairs),
         "whole step (run_steps, 20 steps)": per_step(cfg, params, st, steps=20, pairs=pairs) * 1e3,
     }
@@ -138,6 +140,7 @@ def part_d(n=40, steps=800):
             "events": int(st.breakage_events), "compiles": res.timings.get("compiles"),
             "neighbors_K": int(pairs.nbrs.idx.shape[1]), "active_pairs": int(pairs.max_active),
             "pair_buckets": [list(b) for b in cfg.pair_buckets], "pair_capacity": list(cfg.pair_capacity),
+            "sat_capacity": None if cfg.sat_capacity is None else list(cfg.sat_capacity),
             "rebuilds_per_step": rebuilds, "stages_ms": stages, "timings": res.timings,
             "reallocations": res.reallocations}
 
@@ -247,7 +250,8 @@ def main():
             f"**({label}) A breaking charge** — the shatter test with {x.get('n', 40)} particles, "
             f"{x.get('steps', 800)} steps after the first impact ({x['alive']} alive, {x['events']} breakage events, "
             f"{x['capacity']} slots, neighbour-list width {x['neighbors_K']}, {x['active_pairs']} pairs with overlapping "
-            f"bounding spheres; pair size classes (V, F) {x['pair_buckets']} with capacities {x['pair_capacity']}; "
+            f"bounding spheres; pair size classes (V, F) {x['pair_buckets']} with capacities {x['pair_capacity']}"
+            f"{', full-SAT lists ' + str(x['sat_capacity']) if x.get('sat_capacity') else ''}; "
             f"getting there: compile {x['timings']['compile_s']:.0f} s in {x.get('compiles', '?')} compiles, run "
             f"{x['timings']['run_s']:.0f} s with {x['reallocations']} re-runs). Cost of each stage (ms, median):",
             "",
@@ -256,7 +260,10 @@ def main():
         ]
         lines += [f"| {k} | {v:.2f} |" for k, v in x["stages_ms"].items()]
         lines += ["", f"Pairs by size class against one padded table: "
-                  f"{x['stages_ms']['pairs, one padded table'] / x['stages_ms']['pairs by size class']:.1f}x faster.", ""]
+                  f"{x['stages_ms']['pairs, one padded table'] / x['stages_ms']['pairs by size class']:.1f}x faster"
+                  + (f"; the facing-face test before the full SAT: "
+                     f"{x['stages_ms']['pairs by size class, no facing-face test'] / x['stages_ms']['pairs by size class']:.1f}x"
+                     if 'pairs by size class, no facing-face test' in x['stages_ms'] else "") + ".", ""]
     if e is not None:
         step_s = e["stages_ms"]["whole step (run_steps, 20 steps)"] / 1e3
         lines += [f"At (e)'s cost per step the default shatter run (29 563 steps) would take about "

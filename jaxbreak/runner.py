@@ -152,7 +152,8 @@ def _check_footprint(fail, state, pairs, what: str, cfg) -> None:
     need = sum(x.nbytes for x in leaves)
     if need > memory_limit():
         sizes = f"neighbour list {tuple(pairs.nbrs.idx.shape)}" if pairs is not None else ""
-        sizes += f", wall capacity {cfg.wall_capacity}, pair classes {cfg.pair_capacity}"
+        sizes += (f", wall capacity {cfg.wall_capacity}, pair classes {cfg.pair_capacity}"
+                  f" (full SAT {cfg.sat_capacity})")
         fail(f"{what} ({sizes.lstrip(', ')}) would need about {format_bytes(need)} of memory, more than the "
              f"{format_bytes(memory_limit())} allowed (JAXBREAK_MAX_MEMORY sets the limit)")
 
@@ -303,7 +304,8 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
         # not capped at C x P: the list length must not depend on the slots (growing runs)
         cfg = dataclasses.replace(cfg, wall_capacity=wall_capacity)
     if cfg.pair_buckets is not None:   # polyhedron pairs by size class: capacities measured here
-        cfg = dataclasses.replace(cfg, pair_capacity=pair_capacity_for(cfg, params, state, pairs))
+        cfg = dataclasses.replace(cfg, pair_capacity=pair_capacity_for(cfg, params, state, pairs),
+                                  sat_capacity=pair_capacity_for(cfg, params, state, pairs, narrow=True))
     chunk_steps = int(min(chunk_steps, max(n_steps, 1)))
     if frame_every is not None:
         if sample_every is not None:
@@ -395,13 +397,15 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
             cfg = dataclasses.replace(cfg, wall_capacity=_grown_capacity(cfg.wall_capacity,
                                                                          auto_wall_capacity(new_state)))
             grew = True
-        if (new_bits & ErrorCode.PAIR_BUCKET_OVERFLOW) and cfg.pair_capacity is not None:
-            # a size class had more active pairs than its capacity: size every class for 1.5 x
-            # the chunk's end (fragments keep appearing; a re-run costs a compile and a chunk),
-            # at least doubling the one that overflowed
-            cfg = dataclasses.replace(cfg, pair_capacity=_grown_capacity(
-                cfg.pair_capacity, pair_capacity_for(cfg, params, new_state, new_pairs, multiplier=1.5)))
-            grew = True
+        for bit, field, narrow in ((ErrorCode.PAIR_BUCKET_OVERFLOW, "pair_capacity", False),
+                                   (ErrorCode.SAT_OVERFLOW, "sat_capacity", True)):
+            if (new_bits & bit) and getattr(cfg, field) is not None:
+                # a size class's list (candidates; those the facing faces leave) was too short:
+                # size every class for 1.5 x the chunk's end (fragments keep appearing; a re-run
+                # costs a compile and a chunk), at least doubling the one that overflowed
+                cfg = dataclasses.replace(cfg, **{field: _grown_capacity(getattr(cfg, field), pair_capacity_for(
+                    cfg, params, new_state, new_pairs, multiplier=1.5, narrow=narrow))})
+                grew = True
         if pairs is not None and bool(overflowed(new_pairs)):
             # a larger neighbour list (from the chunk's start, sized for its end as well)
             pairs = reallocate_pairs(scene, params, state, new_pairs, start=pairs, end_state=new_state)
@@ -438,6 +442,8 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
         done += n
         k += 1
         bar.update(n)
+        if done < n_steps:
+            cfg = _shrunk_sat_capacity(cfg, params, state, pairs)
         if frame_every is not None:
             if done % frame_every == 0 or done == n_steps:
                 frames.append(_frame(state))
@@ -476,6 +482,18 @@ def chunk_lengths(frame_every: int, chunk_steps: int) -> list:
     m = -(-int(frame_every) // int(chunk_steps))
     q, r = divmod(int(frame_every), m)
     return [q + 1] * r + [q] * (m - r)
+
+
+def _shrunk_sat_capacity(cfg, params, state, pairs):
+    """The full-SAT lists after a chunk: a class whose list is 4x or more what its pairs
+    need now (1.5 x) goes back to that.  Sibling fragments touch when they are created, so
+    the list grows after every breakage event and would keep that length while they fly
+    apart (a compiled program per length is cached: coming back to one costs no compile)."""
+    if cfg.sat_capacity is None or max(cfg.sat_capacity) <= 64:
+        return cfg
+    need = pair_capacity_for(cfg, params, state, pairs, multiplier=1.5, narrow=True)
+    new = tuple(n if o >= 4 * n else o for o, n in zip(cfg.sat_capacity, need))
+    return cfg if new == cfg.sat_capacity else dataclasses.replace(cfg, sat_capacity=new)
 
 
 def _grown_capacity(old, estimate):

@@ -26,7 +26,7 @@ from jaxbreak.core import quaternion as quat
 from jaxbreak.core.compaction import compact_mask, pad_row
 from jaxbreak.core.errors import ErrorCode
 from jaxbreak.core.validation import resolve_capacity
-from jaxbreak.physics.pair_geometry import centre_line_separated
+from jaxbreak.physics.pair_geometry import centre_line_separated, facing_faces_separated
 from jaxbreak.physics.planes import plane_reach
 
 __all__ = ["PairState", "allocate_pairs", "reallocate_pairs", "overflowed", "broad_phase", "pair_entries",
@@ -255,38 +255,61 @@ def wall_capacity_for(cfg, params, state, *, multiplier: float = 1.5, bucket: in
     return int(max(math.ceil(n_live / 8), math.ceil(multiplier * near), 1))
 
 
-def pair_capacity_for(cfg, params, state, pstate: PairState, *, multiplier: float = 1.25) -> tuple | None:
-    """Host: the capacities of the polyhedron-pair size classes (``cfg.pair_buckets``) for
-    ``state`` and its list: per class, the larger of N/16 (N alive particles; spare slots
-    change nothing), 8 and ``multiplier`` x its pairs whose bounding spheres overlap now and
-    that their centre line does not separate (what the step evaluates), in a size bucket (few distinct compiled steps).  None without pair classes.  The step
-    raises ``PAIR_BUCKET_OVERFLOW`` when a class has more; the runner grows and re-runs."""
-    if cfg.pair_buckets is None or pstate is None:
-        return None
-    from jaxbreak.world.state import capacity_bucket
-
-    if state.position.ndim == 3:   # replicates: one capacity for the batch (the largest)
-        members = [pair_capacity_for(cfg, params, jax.tree_util.tree_map(lambda x: x[r], state),
-                                     jax.tree_util.tree_map(lambda x: x[r], pstate), multiplier=multiplier)
-                   for r in range(state.position.shape[0])]
-        return tuple(max(c) for c in zip(*members))
+def _class_pairs(cfg, params, state, pstate: PairState):
+    """Host: (class, facing-faces separated) (E,) numpy arrays of the polyhedron pairs the
+    step evaluates now: bounding spheres overlapping, not separated along the centre line."""
     shapes = params.shapes
     idx = pstate.nbrs.idx
     sid = state.shape_id
     sid_j = pad_row(sid)[idx]
     over = _bounding_overlap(idx, state.position, shapes.radius[sid], state.alive)
     over = over & ~shapes.is_sphere[sid][:, None] & ~shapes.is_sphere[sid_j]
-    # as the step does: pairs separated along their centre line are not evaluated
     rows, cols = np.nonzero(np.asarray(over))
     i, j = jnp.asarray(rows, jnp.int32), idx[rows, cols]
     rot = quat.to_matrix(state.orientation)
     sep = np.asarray(centre_line_separated(shapes.features["support_bound"], sid[i], sid[j], rot[i], rot[j],
                                            state.position[i], state.position[j]))
+    i, j = i[~sep], j[~sep]
     cls = np.asarray(jnp.maximum(shapes.pair_bucket[sid[i]], shapes.pair_bucket[sid[j]]))
-    counts = np.bincount(cls[~sep], minlength=len(cfg.pair_buckets))
+    facing = np.zeros(len(cls), bool)
+    for b, (nv, nf) in enumerate(cfg.pair_buckets):   # as the step does: each class cut to its own size
+        k = np.flatnonzero(cls == b)
+        if len(k):
+            a, c = i[k], j[k]
+            facing[k] = np.asarray(facing_faces_separated(shapes.features, sid[a], sid[c], rot[a], rot[c],
+                                                          state.position[a], state.position[c], nv, nf))
+    return cls, facing
+
+
+def _per_member(fn, cfg, params, state, pstate, **kw):
+    """Replicates: one capacity per class for the whole batch (the largest of the members)."""
+    members = [fn(cfg, params, jax.tree_util.tree_map(lambda x: x[r], state),
+                  jax.tree_util.tree_map(lambda x: x[r], pstate), **kw) for r in range(state.position.shape[0])]
+    return tuple(max(c) for c in zip(*members))
+
+
+def pair_capacity_for(cfg, params, state, pstate: PairState, *, multiplier: float = 1.25,
+                      narrow: bool = False) -> tuple | None:
+    """Host: the capacities of the polyhedron-pair size classes (``cfg.pair_buckets``) for
+    ``state`` and its list: per class, the larger of N/16 (N alive particles; spare slots
+    change nothing), 8 and ``multiplier`` x its pairs whose bounding spheres overlap now and
+    that their centre line does not separate (what the step evaluates), in a size bucket
+    (few distinct compiled steps).  ``narrow``: the second list instead
+    (``StepConfig.sat_capacity``), the pairs of each class that the facing faces do not
+    separate either (at least N/64).  None without pair classes.  The step raises
+    ``PAIR_BUCKET_OVERFLOW`` when a class has more; the runner grows and re-runs."""
+    if cfg.pair_buckets is None or pstate is None:
+        return None
+    from jaxbreak.world.state import capacity_bucket
+
+    if state.position.ndim == 3:
+        return _per_member(pair_capacity_for, cfg, params, state, pstate, multiplier=multiplier, narrow=narrow)
+    cls, facing = _class_pairs(cfg, params, state, pstate)
+    counts = np.bincount(cls[~facing] if narrow else cls, minlength=len(cfg.pair_buckets))
     n_live = int(jnp.sum(state.alive))
+    floor = math.ceil(n_live / (64 if narrow else 16))
     # four steps per octave: a class's pairs cost V_b F_b each, more than a rare re-compile
-    return tuple(capacity_bucket(max(math.ceil(multiplier * int(c)), math.ceil(n_live / 16), 8), minimum=8, steps=4)
+    return tuple(capacity_bucket(max(math.ceil(multiplier * int(c)), floor, 8), minimum=8, steps=4)
                  for c in counts[:len(cfg.pair_buckets)])
 
 

@@ -37,6 +37,7 @@ class ErrorCode(enum.IntFlag):
     WALL_LIST_OVERFLOW = 2048  # wall-list capacity exceeded (particle-plane entries within reach)
     PAIR_BUCKET_OVERFLOW = 4096  # more active pairs of one shape-size class than its capacity
     RECORD_OVERFLOW = 8192     # a recorded particle had more pair contacts than contact_record's max_pairs
+    SAT_OVERFLOW = 16384       # more pairs of one size class left by the facing faces than its full-SAT capacity
 
 
 _TEXT = {
@@ -53,6 +54,8 @@ _TEXT = {
     ErrorCode.CONTACT_OVERFLOW: "active-pair capacity exceeded (pairs whose bounding spheres overlap)",
     ErrorCode.WALL_LIST_OVERFLOW: "wall-list capacity exceeded (particle-plane entries within reach)",
     ErrorCode.PAIR_BUCKET_OVERFLOW: "more active pairs of one shape-size class than its pair capacity",
+    ErrorCode.SAT_OVERFLOW: "more pairs of one shape-size class left by the facing-face test than its "
+                            "full-SAT capacity",
     ErrorCode.RECORD_OVERFLOW: "a recorded particle had more pair contacts than contact_record's max_pairs "
                                "(raise max_pairs)",
 }
@@ -67,7 +70,8 @@ NONFINITE = ErrorCode.NAN | ErrorCode.INVALID_INPUT
 LIST_OVERFLOW = (ErrorCode.NEIGHBOR_OVERFLOW | ErrorCode.CELL_OVERFLOW | ErrorCode.RADIUS_OVERFLOW
                  | ErrorCode.CONTACT_OVERFLOW | ErrorCode.WALL_LIST_OVERFLOW)
 #: Bits the runner can clear by growing a static capacity and re-running the chunk.
-RETRYABLE = LIST_OVERFLOW | ErrorCode.WALL_OVERFLOW | ErrorCode.SLOT_OVERFLOW | ErrorCode.PAIR_BUCKET_OVERFLOW
+RETRYABLE = (LIST_OVERFLOW | ErrorCode.WALL_OVERFLOW | ErrorCode.SLOT_OVERFLOW | ErrorCode.PAIR_BUCKET_OVERFLOW
+             | ErrorCode.SAT_OVERFLOW)
 #: Informational bits.
 WARNING = ErrorCode.OUTSIDE_GRID
 

@@ -47,9 +47,8 @@ def pair_stage(cfg, params, state, geo, pairs: PairState, forces: Forces, select
                                  pad_row(geo.is_sphere)[j] & pad_row(geo.is_sphere)[i], depth, normal,
                                  params.pairs.overlap_share[mat_i, mat_j])
     depth = jnp.where(valid, depth, -1)
-    if cfg.bucketed_pairs:   # a size class's capacity exceeded: the runner grows it, re-runs
-        state = state.replace(errors=state.errors | jnp.where(
-            class_overflow, ErrorCode.PAIR_BUCKET_OVERFLOW, 0).astype(jnp.int32))
+    if cfg.bucketed_pairs:   # a size class's list exceeded (its bits): the runner grows it, re-runs
+        state = state.replace(errors=state.errors | class_overflow)
     take = lambda x, k: pad_row(x)[k]
     m_i, m_j = take(state.mass, i), take(state.mass, j)
     r_i, r_j = take(geo.radius, i), take(geo.radius, j)

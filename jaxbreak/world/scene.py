@@ -59,6 +59,8 @@ class StepConfig:
     pair_buckets: tuple | None = None    # (V_b, F_b) of the size classes of polyhedron pairs (fast
     #                                      SAT; None: one padded evaluation)
     pair_capacity: tuple | None = None   # active pairs evaluated per class (the runner sizes it)
+    sat_capacity: tuple | None = None    # per class: its pairs the facing-face test does not
+    #                                      separate, given the full face SAT (None: every pair)
     feed: object | None = None          # jaxbreak.world.flow.FeedConfig
     outlet: tuple | None = None         # ((3,), (3,)) outlet box [m]
     impact_edges: tuple | None = None   # impact-energy bin edges [J] (wall-impact statistics)

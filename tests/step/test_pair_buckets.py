@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from tolerances import assert_same_forces, tol
 
-from jaxbreak.broadphase.contact_lists import allocate_pairs, move_springs, pair_capacity_for
+from jaxbreak.broadphase.contact_lists import _class_pairs, allocate_pairs, move_springs, pair_capacity_for
 from jaxbreak.core.errors import ErrorCode
 from jaxbreak.core.quaternion import random_np
 from jaxbreak.step.forces import Forces, particle_geometry
@@ -50,7 +50,8 @@ def test_pair_classes_equal_single_padded_evaluation(dtype, with_spheres):
     cfg = scene.step_config()
     assert cfg.pair_buckets is not None and len(cfg.pair_buckets) >= 3
     pairs = allocate_pairs(scene, params, state)
-    bucketed = dataclasses.replace(cfg, pair_capacity=pair_capacity_for(cfg, params, state, pairs))
+    bucketed = dataclasses.replace(cfg, pair_capacity=pair_capacity_for(cfg, params, state, pairs),
+                                   sat_capacity=pair_capacity_for(cfg, params, state, pairs, narrow=True))
     padded = dataclasses.replace(cfg, pair_buckets=None)
     geo = particle_geometry(cfg, params, state)
     (fb, sb, pb), (fp, sp, pp) = [pair_stage(c, params, state, geo, pairs, Forces.zeros(state))
@@ -68,9 +69,17 @@ def test_pair_class_overflow_sets_its_bit():
     params = scene.params()
     cfg = scene.step_config()
     pairs = allocate_pairs(scene, params, state)
-    tiny = dataclasses.replace(cfg, pair_capacity=(1,) * len(cfg.pair_buckets))
-    _, st, _ = pair_stage(tiny, params, state, particle_geometry(cfg, params, state), pairs, Forces.zeros(state))
-    assert int(st.errors) & ErrorCode.PAIR_BUCKET_OVERFLOW
+    full = pair_capacity_for(cfg, params, state, pairs)
+    for tiny, bit in ((dataclasses.replace(cfg, pair_capacity=(1,) * len(cfg.pair_buckets)),
+                       ErrorCode.PAIR_BUCKET_OVERFLOW),
+                      (dataclasses.replace(cfg, pair_capacity=full, sat_capacity=(1,) * len(cfg.pair_buckets)),
+                       ErrorCode.SAT_OVERFLOW)):
+        _, st, _ = pair_stage(tiny, params, state, particle_geometry(cfg, params, state), pairs, Forces.zeros(state))
+        assert int(st.errors) == bit, (int(st.errors), bit)
+    enough = dataclasses.replace(cfg, pair_capacity=full, sat_capacity=pair_capacity_for(cfg, params, state, pairs,
+                                                                                         narrow=True))
+    _, st, _ = pair_stage(enough, params, state, particle_geometry(cfg, params, state), pairs, Forces.zeros(state))
+    assert int(st.errors) == 0
 
 
 def _brute_force_move(spring, partner, new_idx):
@@ -117,6 +126,49 @@ def test_moved_springs_equal_brute_force_match(C, K, K_new):
     np.testing.assert_array_equal(np.asarray(got), expected)
 
 
+def _fragments(dtype, n=120, seed=11):
+    """A dense cluster of flat, elongated fragment-like hulls (loose bounding spheres, as
+    Voronoi fragments have) of 8-30 vertices."""
+    from jaxbreak.world.shapes import convex_polyhedron
+
+    rng = np.random.default_rng(seed)
+    shapes = [convex_polyhedron(rng.normal(size=(nv, 3)) * np.array([1.0, 0.55, 0.3]) * 0.006)
+              for nv in (8, 14, 20, 30, 60)]
+    p = mat.Material("p", 2000.0, 0.25, 1e7)
+    scene = Scene(shapes=shapes, materials=[p], interactions={("p", "p"): mat.Interaction(0.5, 0.3, stiffness=1e6)},
+                  effects=Effects(gravity=False, walls=False, particle_contact=True), stiffness=1e6, dt=1e-6,
+                  dtype=dtype, allow_large_dt=True, exact_polyhedra=False)
+    state = scene.make_state(capacity=n, position=rng.uniform(-0.03, 0.03, (n, 3)),
+                             shape_id=rng.integers(0, len(shapes), n), orientation=random_np(rng, n),
+                             velocity=rng.normal(0, 0.3, (n, 3)), angular_velocity=rng.normal(0, 5, (n, 3)),
+                             max_initial_overlap=None)
+    return scene, state
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_facing_faces_first_equal_the_full_face_sat(dtype):
+    """The facing faces tested before the full face SAT (``StepConfig.sat_capacity``), the
+    second lists exactly full: forces, torques, compressive forces and springs equal the
+    single padded evaluation (the full SAT on every pair)."""
+    scene, state = _fragments(dtype)
+    params = scene.params()
+    cfg = scene.step_config()
+    pairs = allocate_pairs(scene, params, state)
+    cls, facing = _class_pairs(cfg, params, state, pairs)
+    assert facing.sum() > 0.3 * len(facing) and len(np.unique(cls)) >= 2, (facing.sum(), len(facing))
+    sat = tuple(max(1, int(c)) for c in np.bincount(cls[~facing], minlength=len(cfg.pair_buckets)))
+    narrow = dataclasses.replace(cfg, pair_capacity=pair_capacity_for(cfg, params, state, pairs), sat_capacity=sat)
+    padded = dataclasses.replace(cfg, pair_buckets=None)
+    geo = particle_geometry(cfg, params, state)
+    (fn, sn, pn), (fp, sp, pp) = [pair_stage(c, params, state, geo, pairs, Forces.zeros(state))
+                                  for c in (narrow, padded)]
+    assert int(sn.errors) == 0
+    assert int(np.sum(np.asarray(fp.n_contacts))) // 2 > 20
+    assert_same_forces(fn, fp, dtype)
+    t = tol(dtype, "geometry")
+    np.testing.assert_allclose(np.asarray(pn.spring), np.asarray(pp.spring), rtol=t["rtol"], atol=1e-12)
+
+
 def test_centre_line_exit_never_drops_a_touching_pair():
     """The centre line is only taken as separating when it is one: every pair it separates
     has no penetration by the exact Gauss-map SAT (an independent test), and in a dense
@@ -155,3 +207,12 @@ def test_centre_line_exit_never_drops_a_touching_pair():
     assert len(sep) > 100 and 0.2 < sep.mean() < 0.95, (len(sep), sep.mean())
     assert np.all(depth[sep] <= 1e-12), depth[sep].max()
     assert np.any(depth[~sep] > 0)
+    # the facing faces next: also only a proof of separation, and it takes most of the rest
+    from jaxbreak.physics.pair_geometry import facing_faces_separated
+
+    facing = np.asarray(facing_faces_separated(params.shapes.features, state.shape_id[i], state.shape_id[j], rot[i],
+                                               rot[j], state.position[i], state.position[j]))
+    assert np.all(depth[facing] <= 1e-12), depth[facing].max()
+    rest = ~sep & (depth <= 0)
+    assert facing[rest].mean() > 0.5, facing[rest].mean()
+    assert np.any(depth[~sep & ~facing] > 0)
