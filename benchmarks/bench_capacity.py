@@ -87,7 +87,7 @@ def part_b(resolution=18, n=25):
             "bucketed_ms": bucketed * 1e3, "padded_ms": padded * 1e3}
 
 
-def part_d(n=40, steps=800):
+def part_d(n=40, steps=2000):
     """A breaking charge (the shatter test with ``n`` particles, ``steps`` steps after the
     first impact): the pair stage by size class against one padded evaluation, and the
     cost of each stage of its step."""
@@ -248,7 +248,7 @@ def main():
             continue
         lines += [
             f"**({label}) A breaking charge** — the shatter test with {x.get('n', 40)} particles, "
-            f"{x.get('steps', 800)} steps after the first impact ({x['alive']} alive, {x['events']} breakage events, "
+            f"{x.get('steps', 2000)} steps after the first impact ({x['alive']} alive, {x['events']} breakage events, "
             f"{x['capacity']} slots, neighbour-list width {x['neighbors_K']}, {x['active_pairs']} pairs with overlapping "
             f"bounding spheres; pair size classes (V, F) {x['pair_buckets']} with capacities {x['pair_capacity']}"
             f"{', full-SAT lists ' + str(x['sat_capacity']) if x.get('sat_capacity') else ''}; "

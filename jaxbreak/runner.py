@@ -442,8 +442,6 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
         done += n
         k += 1
         bar.update(n)
-        if done < n_steps:
-            cfg = _shrunk_sat_capacity(cfg, params, state, pairs)
         if frame_every is not None:
             if done % frame_every == 0 or done == n_steps:
                 frames.append(_frame(state))
@@ -482,18 +480,6 @@ def chunk_lengths(frame_every: int, chunk_steps: int) -> list:
     m = -(-int(frame_every) // int(chunk_steps))
     q, r = divmod(int(frame_every), m)
     return [q + 1] * r + [q] * (m - r)
-
-
-def _shrunk_sat_capacity(cfg, params, state, pairs):
-    """The full-SAT lists after a chunk: a class whose list is 4x or more what its pairs
-    need now (1.5 x) goes back to that.  Sibling fragments touch when they are created, so
-    the list grows after every breakage event and would keep that length while they fly
-    apart (a compiled program per length is cached: coming back to one costs no compile)."""
-    if cfg.sat_capacity is None or max(cfg.sat_capacity) <= 64:
-        return cfg
-    need = pair_capacity_for(cfg, params, state, pairs, multiplier=1.5, narrow=True)
-    new = tuple(n if o >= 4 * n else o for o, n in zip(cfg.sat_capacity, need))
-    return cfg if new == cfg.sat_capacity else dataclasses.replace(cfg, sat_capacity=new)
 
 
 def _grown_capacity(old, estimate):

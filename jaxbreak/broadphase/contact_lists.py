@@ -15,6 +15,7 @@ larger lists and re-runs the chunk.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -255,9 +256,24 @@ def wall_capacity_for(cfg, params, state, *, multiplier: float = 1.5, bucket: in
     return int(max(math.ceil(n_live / 8), math.ceil(multiplier * near), 1))
 
 
+@functools.partial(jax.jit, static_argnames=("buckets",))
+def _pair_tests(features, pair_bucket, sid, rot, pos, i, j, buckets):
+    """(centre line separates, class, facing faces separate) of pairs ``i``, ``j`` (E,):
+    the step's tests, jitted (eager JAX would compile every operation for every new E)."""
+    sep = centre_line_separated(features["support_bound"], sid[i], sid[j], rot[i], rot[j], pos[i], pos[j])
+    cls = jnp.maximum(pair_bucket[sid[i]], pair_bucket[sid[j]])
+    facing = jnp.zeros(i.shape, bool)
+    for b, (nv, nf) in enumerate(buckets):   # as the step does: each class cut to its own size
+        facing = jnp.where(cls == b, facing_faces_separated(features, sid[i], sid[j], rot[i], rot[j], pos[i], pos[j],
+                                                            nv, nf), facing)
+    return sep, cls, facing
+
+
 def _class_pairs(cfg, params, state, pstate: PairState):
     """Host: (class, facing-faces separated) (E,) numpy arrays of the polyhedron pairs the
     step evaluates now: bounding spheres overlapping, not separated along the centre line."""
+    from jaxbreak.world.state import capacity_bucket
+
     shapes = params.shapes
     idx = pstate.nbrs.idx
     sid = state.shape_id
@@ -265,20 +281,15 @@ def _class_pairs(cfg, params, state, pstate: PairState):
     over = _bounding_overlap(idx, state.position, shapes.radius[sid], state.alive)
     over = over & ~shapes.is_sphere[sid][:, None] & ~shapes.is_sphere[sid_j]
     rows, cols = np.nonzero(np.asarray(over))
-    i, j = jnp.asarray(rows, jnp.int32), idx[rows, cols]
-    rot = quat.to_matrix(state.orientation)
-    sep = np.asarray(centre_line_separated(shapes.features["support_bound"], sid[i], sid[j], rot[i], rot[j],
-                                           state.position[i], state.position[j]))
-    i, j = i[~sep], j[~sep]
-    cls = np.asarray(jnp.maximum(shapes.pair_bucket[sid[i]], shapes.pair_bucket[sid[j]]))
-    facing = np.zeros(len(cls), bool)
-    for b, (nv, nf) in enumerate(cfg.pair_buckets):   # as the step does: each class cut to its own size
-        k = np.flatnonzero(cls == b)
-        if len(k):
-            a, c = i[k], j[k]
-            facing[k] = np.asarray(facing_faces_separated(shapes.features, sid[a], sid[c], rot[a], rot[c],
-                                                          state.position[a], state.position[c], nv, nf))
-    return cls, facing
+    n = len(rows)
+    size = capacity_bucket(max(n, 1), minimum=256)          # few distinct lengths: few compiles
+    i = np.zeros(size, np.int32)
+    j = np.zeros(size, np.int32)
+    i[:n], j[:n] = rows, np.asarray(idx)[rows, cols]
+    sep, cls, facing = (np.asarray(x)[:n] for x in _pair_tests(
+        shapes.features, shapes.pair_bucket, sid, quat.to_matrix(state.orientation), state.position,
+        jnp.asarray(i), jnp.asarray(j), tuple(map(tuple, cfg.pair_buckets))))
+    return cls[~sep], facing[~sep]
 
 
 def _per_member(fn, cfg, params, state, pstate, **kw):
