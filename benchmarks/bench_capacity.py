@@ -88,12 +88,12 @@ def part_b(resolution=18, n=25):
 
 
 def part_d(n=40, steps=2000):
-    """A breaking charge (the shatter test with ``n`` particles, ``steps`` steps after the
-    first impact): the pair stage by size class against one padded evaluation, and the
+    """A breaking charge (the shatter test with ``n`` particles, ``steps`` steps from the start,
+    just before the first impact): the pair stage by size class against one padded evaluation, and the
     cost of each stage of its step."""
     import jax
 
-    from jaxbreak.broadphase.contact_lists import broad_phase
+    from jaxbreak.broadphase.contact_lists import allocate_pairs, broad_phase
     from jaxbreak.core.quaternion import random_np
     from jaxbreak.scenes.shatter import ShatterOptions, _charge, shatter_scene
     from jaxbreak.step.forces import Forces, particle_geometry
@@ -123,10 +123,17 @@ def part_d(n=40, steps=2000):
         stale = dataclasses.replace(pr, nbrs=dataclasses.replace(pr.nbrs, ref_alive=~pr.nbrs.ref_alive))
         return broad_phase(cfg, p, s, particle_geometry(cfg, p, s), stale).spring
 
+    # the same list on full-reach cells (3 x 3 x 3, the grid before half-reach cells)
+    coarse = allocate_pairs(scene, params, st, cell_size=None, active_capacity=pairs.active_slots.shape[0],
+                            wall_capacity=pairs.wall_slots.shape[0])
+    coarse = dataclasses.replace(coarse, spring=pairs.spring, partner=pairs.partner) \
+        if coarse.nbrs.idx.shape == pairs.nbrs.idx.shape else coarse
+
     stages = {
         "broad phase, no rebuild": timed(lambda p, s, pr: broad_phase(cfg, p, s, particle_geometry(cfg, p, s), pr).spring,
                                          params, st, pairs),
         "broad phase, rebuild": timed(rebuild, params, st, pairs),
+        "broad phase, rebuild, full-reach cells": timed(rebuild, params, st, coarse),
         "walls": timed(lambda p, s, pr: wall_stage(cfg, p, s, particle_geometry(cfg, p, s), pr,
                                                    Forces.zeros(s))[0].force, params, st, pairs),
         "pairs by size class": timed(pairs_only(cfg), params, st, pairs),
@@ -138,7 +145,9 @@ def part_d(n=40, steps=2000):
     rebuilds = int(st.step) and float(pairs.nbrs.build_count) / float(st.step)
     return {"n": n, "steps": steps, "alive": int(st.alive.sum()), "capacity": st.capacity,
             "events": int(st.breakage_events), "compiles": res.timings.get("compiles"),
-            "neighbors_K": int(pairs.nbrs.idx.shape[1]), "active_pairs": int(pairs.max_active),
+            "neighbors_K": int(pairs.nbrs.idx.shape[1]), "cell_reach": pairs.nbrs.config.reach,
+            "candidates_per_row": (2 * pairs.nbrs.config.reach + 1) ** 2 * pairs.nbrs.config.cell_capacity,
+            "candidates_per_row_full_reach": (2 * coarse.nbrs.config.reach + 1) ** 2 * coarse.nbrs.config.cell_capacity, "active_pairs": int(pairs.max_active),
             "pair_buckets": [list(b) for b in cfg.pair_buckets], "pair_capacity": list(cfg.pair_capacity),
             "sat_capacity": None if cfg.sat_capacity is None else list(cfg.sat_capacity),
             "rebuilds_per_step": rebuilds, "stages_ms": stages, "timings": res.timings,
@@ -248,7 +257,7 @@ def main():
             continue
         lines += [
             f"**({label}) A breaking charge** — the shatter test with {x.get('n', 40)} particles, "
-            f"{x.get('steps', 2000)} steps after the first impact ({x['alive']} alive, {x['events']} breakage events, "
+            f"{x.get('steps', 2000)} steps from the start, the lowest particle 2 mm above the plate ({x['alive']} alive, {x['events']} breakage events, "
             f"{x['capacity']} slots, neighbour-list width {x['neighbors_K']}, {x['active_pairs']} pairs with overlapping "
             f"bounding spheres; pair size classes (V, F) {x['pair_buckets']} with capacities {x['pair_capacity']}"
             f"{', full-SAT lists ' + str(x['sat_capacity']) if x.get('sat_capacity') else ''}; "
@@ -263,7 +272,11 @@ def main():
                   f"{x['stages_ms']['pairs, one padded table'] / x['stages_ms']['pairs by size class']:.1f}x faster"
                   + (f"; the facing-face test before the full SAT: "
                      f"{x['stages_ms']['pairs by size class, no facing-face test'] / x['stages_ms']['pairs by size class']:.1f}x"
-                     if 'pairs by size class, no facing-face test' in x['stages_ms'] else "") + ".", ""]
+                     if 'pairs by size class, no facing-face test' in x['stages_ms'] else "")
+                  + (f"; a list rebuild on half-reach cells ({x['candidates_per_row']} candidates per row) against "
+                     f"full-reach cells ({x['candidates_per_row_full_reach']}): "
+                     f"{x['stages_ms']['broad phase, rebuild, full-reach cells'] / x['stages_ms']['broad phase, rebuild']:.1f}x"
+                     if 'broad phase, rebuild, full-reach cells' in x['stages_ms'] else "") + ".", ""]
     if e is not None:
         step_s = e["stages_ms"]["whole step (run_steps, 20 steps)"] / 1e3
         lines += [f"At (e)'s cost per step the default shatter run (29 563 steps) would take about "

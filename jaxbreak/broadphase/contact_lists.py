@@ -66,7 +66,8 @@ def _skin(scene) -> float:
 
 
 def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=None,
-                   capacity_multiplier: float = 1.5, active_capacity="auto", wall_capacity="auto") -> PairState:
+                   capacity_multiplier: float = 1.5, active_capacity="auto", wall_capacity="auto",
+                   cell_size="auto") -> PairState:
     """Host side: size and build the first neighbour list for ``state``.
 
     Args:
@@ -80,12 +81,22 @@ def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=No
         (entries within reach of a plane + skin/2); "auto": the larger of N/8 and
         ``capacity_multiplier`` x the current count; None: the wall stage selects its
         entries itself every step.  Overflow sets ``WALL_LIST_OVERFLOW``.
+      cell_size: the grid's cell [m] (``neighbors.allocate``); "auto": half the largest
+        pair reach 2 r_max + skin (a 5 x 5 x 5 stencil) when the scene's bounding radii
+        differ by more than 2x (fragments beside their parents), else the full reach
+        (3 x 3 x 3 cells); None: the full reach.
     """
     radius = np.asarray(_radii(params, state))
     lo, hi = (None, None) if scene.domain is None else scene.domain
-    nbrs = nb.allocate(np.asarray(state.position), radius, np.asarray(state.alive), skin=_skin(scene),
+    radii = [s.radius for s in scene.all_shapes]
+    skin = _skin(scene)
+    # polydisperse: half-reach cells hold ~30 % fewer candidates per row than full-reach
+    # ones (a breaking charge's list build: 255 -> 184 ms, docs/benchmarks.md (e))
+    if isinstance(cell_size, str) and cell_size == "auto":
+        cell_size = 0.5 * (2 * max(radii) + skin) if max(radii) > 2 * min(radii) else None
+    nbrs = nb.allocate(np.asarray(state.position), radius, np.asarray(state.alive), skin=skin,
                        half=True, capacity_multiplier=capacity_multiplier, box_lower=lo, box_upper=hi,
-                       max_radius=max(s.radius for s in scene.all_shapes),
+                       max_radius=max(radii), cell_size=cell_size,
                        max_neighbors=max_neighbors, cell_capacity=cell_capacity)
     C, K = nbrs.idx.shape
     count = lambda: int(jnp.sum(_bounding_overlap(nbrs.idx, state.position, jnp.asarray(radius), state.alive)))
@@ -265,7 +276,7 @@ def _pair_tests(features, pair_bucket, sid, rot, pos, i, j, buckets):
     facing = jnp.zeros(i.shape, bool)
     for b, (nv, nf) in enumerate(buckets):   # as the step does: each class cut to its own size
         facing = jnp.where(cls == b, facing_faces_separated(features, sid[i], sid[j], rot[i], rot[j], pos[i], pos[j],
-                                                            nv, nf), facing)
+                                                            nv), facing)
     return sep, cls, facing
 
 

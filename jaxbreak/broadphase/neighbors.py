@@ -103,7 +103,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jaxbreak.core.compaction import compact_mask, pad_row
+from jaxbreak.core.compaction import compact_mask, pad_row, row_prefix_sum
 from jaxbreak.core.errors import LIST_OVERFLOW, ErrorCode, error_names
 from jaxbreak.core.validation import optional_positive_int
 
@@ -318,7 +318,7 @@ def _compact(cand, mask, k, sentinel):
     padded with ``sentinel``; entries beyond ``k`` are dropped.  Also returns the counts."""
     b = mask.shape[0]
     m = mask.astype(jnp.int32)
-    slot = jnp.cumsum(m, axis=1) - 1
+    slot = row_prefix_sum(m) - 1
     flat = slot + k * jnp.arange(b, dtype=jnp.int32)[:, None]
     flat = jnp.where(mask & (slot < k), flat, b * k)  # b * k is out of bounds: dropped
     out = jnp.full((b * k,), sentinel, dtype=jnp.int32)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["pad_row", "compact_mask", "scatter_rows", "inclusive_prefix_sum"]
+__all__ = ["pad_row", "compact_mask", "scatter_rows", "inclusive_prefix_sum", "row_prefix_sum"]
 
 
 def pad_row(x):
@@ -38,6 +38,22 @@ def inclusive_prefix_sum(counts, max_total: int):
     within = jnp.dot(x, jnp.triu(jnp.ones((b, b), jnp.float32)), precision=hi)    # prefix inside each block
     before = jnp.dot(jnp.tril(jnp.ones((nb, nb), jnp.float32), -1), within[:, -1], precision=hi)
     return (within + before[:, None]).reshape(-1)[:n].astype(jnp.int32)
+
+
+def row_prefix_sum(counts):
+    """Inclusive prefix sums along the rows of non-negative int32 ``counts`` (R, P), by
+    blocked triangular products as :func:`inclusive_prefix_sum` (XLA CPU's ``cumsum`` along
+    a long row is a windowed reduction, ~3x slower).  Exact while a row sums below 2**24."""
+    R, P = counts.shape
+    if P >= 2**24:
+        return jnp.cumsum(counts, axis=1, dtype=jnp.int32)
+    b = min(_PREFIX_BLOCK, P)
+    nb = -(-P // b)
+    x = jnp.pad(counts, ((0, 0), (0, nb * b - P))).astype(jnp.float32).reshape(R, nb, b)
+    hi = jax.lax.Precision.HIGHEST
+    within = jnp.einsum("rnb,bc->rnc", x, jnp.triu(jnp.ones((b, b), jnp.float32)), precision=hi)
+    before = jnp.einsum("rn,nm->rm", within[..., -1], jnp.triu(jnp.ones((nb, nb), jnp.float32), 1), precision=hi)
+    return (within + before[..., None]).reshape(R, nb * b)[:, :P].astype(jnp.int32)
 
 
 def compact_mask(mask, capacity: int):

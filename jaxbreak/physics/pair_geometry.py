@@ -19,7 +19,7 @@ from jaxbreak.core.errors import ErrorCode
 from jaxbreak.physics import narrowphase as nph
 
 __all__ = ["face_sat_contact", "pair_contacts", "bucketed_face_sat", "centre_line_separated", "support_upper",
-           "facing_faces_separated"]
+           "facing_faces_separated", "cube_cell"]
 
 
 def face_sat_contact(fa, fb):
@@ -52,12 +52,10 @@ def face_sat_contact(fa, fb):
     return depth, n, 0.5 * (ca + cb)
 
 
-def support_upper(bound, sid, w):
-    """Upper bounds (E,) of the support h(w) = max_v v . w of shapes ``sid`` (E,) along their
-    body-frame unit directions ``w`` (E, 3), from the cube-map table ``bound`` (S, 6 n^2)
-    (:func:`jaxbreak.physics.features.support_bound_table`): one table entry per pair, no
-    vertex is read."""
-    n = math.isqrt(bound.shape[1] // 6)
+def cube_cell(w, n: int):
+    """(E,) int32: the cube-map cell of each direction ``w`` (E, 3) (any length > 0), in the
+    order of :func:`jaxbreak.physics.features.support_bound_table`: the cube face of the
+    largest component, then an n x n grid on it."""
     k = jnp.argmax(jnp.abs(w), axis=-1)
     comp = lambda m: jnp.take_along_axis(w, m[:, None], axis=-1)[:, 0]
     wk = comp(k)
@@ -65,7 +63,15 @@ def support_upper(bound, sid, w):
     cell = lambda x: jnp.clip(jnp.floor((x * inv + 1) * (n / 2)), 0, n - 1).astype(jnp.int32)
     face = 2 * k.astype(jnp.int32) + (wk < 0).astype(jnp.int32)
     k = k.astype(jnp.int32)
-    return bound[sid, face * (n * n) + cell(comp((k + 1) % 3)) * n + cell(comp((k + 2) % 3))]
+    return face * (n * n) + cell(comp((k + 1) % 3)) * n + cell(comp((k + 2) % 3))
+
+
+def support_upper(bound, sid, w):
+    """Upper bounds (E,) of the support h(w) = max_v v . w of shapes ``sid`` (E,) along their
+    body-frame unit directions ``w`` (E, 3), from the cube-map table ``bound`` (S, 6 n^2)
+    (:func:`jaxbreak.physics.features.support_bound_table`): one table entry per pair, no
+    vertex is read."""
+    return bound[sid, cube_cell(w, math.isqrt(bound.shape[1] // 6))]
 
 
 def centre_line_separated(bound, sid_a, sid_b, rotation_a, rotation_b, x_a, x_b):
@@ -87,31 +93,31 @@ def centre_line_separated(bound, sid_a, sid_b, rotation_a, rotation_b, x_a, x_b)
     return (reach < dist) & (dist > 0)
 
 
-def facing_faces_separated(features, sid_a, sid_b, rotation_a, rotation_b, x_a, x_b, n_vertices=None, n_faces=None):
-    """(E,) bool: the face of A that faces B most (largest n . u, u from A's centre to B's)
-    or the face of B that faces A most separates the pair.
+def facing_faces_separated(features, sid_a, sid_b, rotation_a, rotation_b, x_a, x_b, n_vertices=None):
+    """(E,) bool: the face of A that faces B (along u, from A's centre to B's) or the face of
+    B that faces A separates the pair.
 
     ``features``: the shape table's features (body frame); ``sid_*`` (E,) shape ids,
-    ``rotation_*`` (E, 3, 3), ``x_*`` (E, 3) [m]; ``n_vertices`` / ``n_faces``: a size
-    class's cut (as :func:`fast_features`).  Two of the face SAT's axes, so a pair
-    separated here has a negative face-SAT depth too (no force either way).  Evaluated in
-    the body frames: F_a + F_b + V_a + V_b dot products and no transformed vertex, instead
-    of the full SAT's V_b F_a + V_a F_b.  In a breaking charge it separates ~98 % of the
-    pairs that pass the centre-line exit and do not touch (measured on the 40-particle
-    shatter test), so the full SAT runs on the few per cent that touch or nearly do.
+    ``rotation_*`` (E, 3, 3), ``x_*`` (E, 3) [m]; ``n_vertices``: a size class's vertex
+    cut (as :func:`fast_features`).  The facing face is looked up, not searched: the face
+    whose normal points most along the cube-map cell of u (``features["facing_face"]``,
+    :func:`jaxbreak.physics.features.facing_face_table`).  Two of the face SAT's axes, so a
+    pair separated here has a negative face-SAT depth too (no force either way).  Evaluated
+    in the body frames: V_a + V_b dot products and no transformed vertex, instead of the
+    full SAT's V_b F_a + V_a F_b.  In a breaking charge it separates ~98 % of the pairs that
+    pass the centre-line exit and do not touch (measured on the 40-particle shatter test),
+    so the full SAT runs on the few per cent that touch or nearly do.
     """
     verts = features["vertices"][:, :n_vertices]
-    normals = features["face_normals"][:, :n_faces]
-    offsets = features["face_offsets"][:, :n_faces]
+    table = features["facing_face"]
+    cells = math.isqrt(table.shape[1] // 6)
     u = x_b - x_a
 
     def beyond(sid_f, rot_f, x_f, sid_v, rot_v, x_v, direction):
-        """The face of shape f most along ``direction`` has every vertex of shape v outside it."""
-        nf = normals[sid_f]                                                    # (E, F, 3) body frame of f
-        k = jnp.argmax(quat.dot3(nf, quat.matvec_t(rot_f, direction)[:, None, :]), axis=1)
-        n_body = jnp.take_along_axis(nf, k[:, None, None], axis=1)[:, 0]
-        n = quat.matvec(rot_f, n_body)                                         # world
-        offset = jnp.take_along_axis(offsets[sid_f], k[:, None], axis=1)[:, 0] + quat.dot3(n, x_f)
+        """The face of shape f facing along ``direction`` has every vertex of shape v outside it."""
+        k = table[sid_f, cube_cell(quat.matvec_t(rot_f, direction), cells)]
+        n = quat.matvec(rot_f, features["face_normals"][sid_f, k])                   # world
+        offset = features["face_offsets"][sid_f, k] + quat.dot3(n, x_f)
         lowest = jnp.min(quat.dot3(verts[sid_v], quat.matvec_t(rot_v, n)[:, None, :]), axis=1) + quat.dot3(n, x_v)
         return lowest > offset
 
@@ -163,21 +169,21 @@ def bucketed_face_sat(cfg, params, state, geo, i, j, evaluate):
     bit = lambda hit, code: jnp.where(hit, code, 0).astype(jnp.int32)
     sat_capacity = cfg.sat_capacity or (None,) * len(cfg.pair_buckets)
     for b, ((nv, nf), capacity, narrow) in enumerate(zip(cfg.pair_buckets, cfg.pair_capacity, sat_capacity)):
-        sel, count = compact_mask((evaluate & (cls == b))[:, None], capacity)     # indices into E
-        overflow = overflow | bit(count > capacity, ErrorCode.PAIR_BUCKET_OVERFLOW)
-        ii, jj = pad_row(i)[sel], pad_row(j)[sel]
-        if narrow is not None:   # the facing faces first: the full SAT only where they do not separate
-            keep = (sel < E) & ~facing_faces_separated(feats, sid[ii], sid[jj], rot[ii], rot[jj], pos[ii], pos[jj],
-                                                       nv, nf)
-            sub, n_sub = compact_mask(keep[:, None], narrow)                      # indices into sel
-            overflow = overflow | bit(n_sub > narrow, ErrorCode.SAT_OVERFLOW)
-            sel = jnp.where(sub < capacity, sel[jnp.minimum(sub, capacity - 1)], E)
+        with jax.named_scope(f"pair_class{b}"):   # profiles name each class's cost
+            sel, count = compact_mask((evaluate & (cls == b))[:, None], capacity)     # indices into E
+            overflow = overflow | bit(count > capacity, ErrorCode.PAIR_BUCKET_OVERFLOW)
             ii, jj = pad_row(i)[sel], pad_row(j)[sel]
-        side = lambda k: fast_features(feats, sid[k], rot[k], pos[k], nv, nf)
-        d, n, p = jax.vmap(face_sat_contact)(side(ii), side(jj))
-        depth = depth.at[sel].set(d, mode="drop")
-        normal = normal.at[sel].set(n, mode="drop")
-        point = point.at[sel].set(p, mode="drop")
+            if narrow is not None:   # the facing faces first: the full SAT only where they do not separate
+                keep = (sel < E) & ~facing_faces_separated(feats, sid[ii], sid[jj], rot[ii], rot[jj], pos[ii], pos[jj], nv)
+                sub, n_sub = compact_mask(keep[:, None], narrow)                      # indices into sel
+                overflow = overflow | bit(n_sub > narrow, ErrorCode.SAT_OVERFLOW)
+                sel = jnp.where(sub < capacity, sel[jnp.minimum(sub, capacity - 1)], E)
+                ii, jj = pad_row(i)[sel], pad_row(j)[sel]
+            side = lambda k: fast_features(feats, sid[k], rot[k], pos[k], nv, nf)
+            d, n, p = jax.vmap(face_sat_contact)(side(ii), side(jj))
+            depth = depth.at[sel].set(d, mode="drop")
+            normal = normal.at[sel].set(n, mode="drop")
+            point = point.at[sel].set(p, mode="drop")
     return depth, normal, point, overflow
 
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from typing import Callable
 
+import jax
 import jax.numpy as jnp
 
 from jaxbreak.breakage.stage import breakage_stage
@@ -48,26 +49,35 @@ def make_step(cfg, contacts: ContactSelection | None = None) -> Callable:
     e = cfg.effects
 
     def step(params, state, pairs=None):
-        geo = particle_geometry(cfg, params, state)
-        forces = Forces.zeros(state)
+        # each stage in a named scope: profiles (jax.profiler) and HLO op names say which stage
+        with jax.named_scope("geometry"):
+            geo = particle_geometry(cfg, params, state)
+            forces = Forces.zeros(state)
         if e.particle_contact:
-            pairs = broad_phase(cfg, params, state, geo, pairs)
+            with jax.named_scope("broad_phase"):
+                pairs = broad_phase(cfg, params, state, geo, pairs)
         if e.walls and cfg.n_walls:
-            forces, state, pairs = wall_stage(cfg, params, state, geo, pairs, forces, contacts)
+            with jax.named_scope("walls"):
+                forces, state, pairs = wall_stage(cfg, params, state, geo, pairs, forces, contacts)
         if e.particle_contact:
-            forces, state, pairs = pair_stage(cfg, params, state, geo, pairs, forces, contacts)
+            with jax.named_scope("pairs"):
+                forces, state, pairs = pair_stage(cfg, params, state, geo, pairs, forces, contacts)
         if e.gravity:
             forces = gravity_stage(cfg, params, state, forces)
-        state = integrate_stage(cfg, state, forces)
+        with jax.named_scope("integrate"):
+            state = integrate_stage(cfg, state, forces)
         if e.breakage:
-            before, state = state, breakage_stage(cfg, params, state)
-            if e.impacts:
-                state = attribute_breakage(before, state)
+            with jax.named_scope("breakage"):
+                before, state = state, breakage_stage(cfg, params, state)
+                if e.impacts:
+                    state = attribute_breakage(before, state)
         if e.outlet:
             state = outlet_stage(cfg, params, state)
         if e.feed:
-            state = feed_stage(cfg, params, state)
-        state = check_stage(cfg, state)
+            with jax.named_scope("feed"):
+                state = feed_stage(cfg, params, state)
+        with jax.named_scope("checks"):
+            state = check_stage(cfg, state)
         state = state.replace(step=state.step + 1, time=state.time + jnp.asarray(cfg.dt, state.dtype))
         if contacts is not None:
             return state, pairs, forces.n_contacts, forces.contacts or {}

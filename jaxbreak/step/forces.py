@@ -12,6 +12,7 @@ from jaxbreak.physics.planes import world_vertices
 __all__ = ["Forces", "ParticleGeometry", "particle_geometry"]
 
 
+@jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Forces:
     """Per-particle sums over the step's contacts (C slots)."""

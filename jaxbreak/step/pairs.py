@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 
 from jaxbreak.broadphase.contact_lists import PairState, pair_entries
@@ -30,7 +31,8 @@ def pair_stage(cfg, params, state, geo, pairs: PairState, forces: Forces, select
     nbrs, spring = pairs.nbrs, pairs.spring
     idx = nbrs.idx
     K = idx.shape[1]
-    i, j, flat, count = pair_entries(pairs, idx, state.position, geo.radius, state.alive)
+    with jax.named_scope("entries"):
+        i, j, flat, count = pair_entries(pairs, idx, state.position, geo.radius, state.alive)
     slots, max_active = pairs.active_slots, pairs.max_active
     if slots is not None:
         overflow = count > slots.shape[0]
@@ -39,7 +41,8 @@ def pair_stage(cfg, params, state, geo, pairs: PairState, forces: Forces, select
         slots, max_active = flat, jnp.maximum(max_active, count)
     alive = pad_row(state.alive)
     valid = (j < C) & alive[i] & alive[j]
-    depth, normal, point, class_overflow = pair_contacts(cfg, params, state, geo, i, j, valid)
+    with jax.named_scope("geometry"):
+        depth, normal, point, class_overflow = pair_contacts(cfg, params, state, geo, i, j, valid)
     # a sphere B's contact point at R_B - share·δ (materials.overlap_share: mid-overlap for
     # equal materials), as against a wall: the same lever arm on a huge sphere as on a plane
     mat_i, mat_j = pad_row(state.material_id)[i], pad_row(state.material_id)[j]
@@ -54,8 +57,9 @@ def pair_stage(cfg, params, state, geo, pairs: PairState, forces: Forces, select
     r_i, r_j = take(geo.radius, i), take(geo.radius, j)
     body = lambda k: Body(take(state.position, k), take(state.velocity, k), take(state.angular_velocity, k))
     s_in = pad_row(spring.reshape(C * K, 3))[flat]
-    r = respond(cfg.law, params.pairs, take(state.material_id, i), take(state.material_id, j), depth, normal, point,
-                body(i), body(j), m_i * m_j / (m_i + m_j), r_i * r_j / (r_i + r_j), s_in, cfg.dt)
+    with jax.named_scope("respond"):
+        r = respond(cfg.law, params.pairs, take(state.material_id, i), take(state.material_id, j), depth, normal, point,
+                    body(i), body(j), m_i * m_j / (m_i + m_j), r_i * r_j / (r_i + r_j), s_in, cfg.dt)
     # one scatter for both partners: B (j) gets +F, A (i) gets -F, each with its lever arm
     out = accumulate(jnp.concatenate([j, i]), jnp.concatenate([r.force, -r.force]),
                      jnp.concatenate([r.torque_b, r.torque_a]), jnp.concatenate([r.normal_force, r.normal_force]),

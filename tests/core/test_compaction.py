@@ -44,6 +44,14 @@ def test_prefix_sum_is_exact():
     np.testing.assert_array_equal(np.asarray(got), np.cumsum(counts))
 
 
+@pytest.mark.parametrize("shape", [(1, 1), (5, 127), (33, 4950)])
+def test_row_prefix_sum_is_exact(shape):
+    # rows as long as a neighbour-list build's candidates (25 segments x 198), and short ones
+    counts = np.random.default_rng(shape[1]).integers(0, 3, shape).astype(np.int32)
+    got = jax.jit(compaction.row_prefix_sum)(jnp.asarray(counts))
+    np.testing.assert_array_equal(np.asarray(got), np.cumsum(counts, axis=1))
+
+
 def _mixed_scene(particle_contact=True):
     """Spheres and boxes falling into a box with a one-sided shelf (rectangle) inside."""
     p = mat.Material("particle", 1455.0, 0.25, 1e7)

@@ -25,6 +25,11 @@ from jaxbreak.world.scene import Effects, Scene
 from jaxbreak.world.shapes import random_convex, sphere, uv_sphere
 
 
+# jitted: eager JAX compiles every operation of the pair stage for every shape it meets
+_pair_stage = jax.jit(lambda cfg, params, state, pairs: pair_stage(
+    cfg, params, state, particle_geometry(cfg, params, state), pairs, Forces.zeros(state)), static_argnums=0)
+
+
 def _cluster(dtype, with_spheres):
     shapes = [uv_sphere(0.04, 12), random_convex(8, 0.008, seed=1), random_convex(24, 0.012, seed=2),
               random_convex(60, 0.02, seed=3)] + ([sphere(0.01)] if with_spheres else [])
@@ -53,9 +58,7 @@ def test_pair_classes_equal_single_padded_evaluation(dtype, with_spheres):
     bucketed = dataclasses.replace(cfg, pair_capacity=pair_capacity_for(cfg, params, state, pairs),
                                    sat_capacity=pair_capacity_for(cfg, params, state, pairs, narrow=True))
     padded = dataclasses.replace(cfg, pair_buckets=None)
-    geo = particle_geometry(cfg, params, state)
-    (fb, sb, pb), (fp, sp, pp) = [pair_stage(c, params, state, geo, pairs, Forces.zeros(state))
-                                  for c in (bucketed, padded)]
+    (fb, sb, pb), (fp, sp, pp) = [_pair_stage(c, params, state, pairs) for c in (bucketed, padded)]
     assert int(sb.errors) == 0
     n_touch = int(np.sum(np.asarray(fp.n_contacts))) // 2
     assert n_touch > 30, n_touch
@@ -74,11 +77,11 @@ def test_pair_class_overflow_sets_its_bit():
                        ErrorCode.PAIR_BUCKET_OVERFLOW),
                       (dataclasses.replace(cfg, pair_capacity=full, sat_capacity=(1,) * len(cfg.pair_buckets)),
                        ErrorCode.SAT_OVERFLOW)):
-        _, st, _ = pair_stage(tiny, params, state, particle_geometry(cfg, params, state), pairs, Forces.zeros(state))
+        _, st, _ = _pair_stage(tiny, params, state, pairs)
         assert int(st.errors) == bit, (int(st.errors), bit)
     enough = dataclasses.replace(cfg, pair_capacity=full, sat_capacity=pair_capacity_for(cfg, params, state, pairs,
                                                                                          narrow=True))
-    _, st, _ = pair_stage(enough, params, state, particle_geometry(cfg, params, state), pairs, Forces.zeros(state))
+    _, st, _ = _pair_stage(enough, params, state, pairs)
     assert int(st.errors) == 0
 
 
@@ -159,9 +162,7 @@ def test_facing_faces_first_equal_the_full_face_sat(dtype):
     sat = tuple(max(1, int(c)) for c in np.bincount(cls[~facing], minlength=len(cfg.pair_buckets)))
     narrow = dataclasses.replace(cfg, pair_capacity=pair_capacity_for(cfg, params, state, pairs), sat_capacity=sat)
     padded = dataclasses.replace(cfg, pair_buckets=None)
-    geo = particle_geometry(cfg, params, state)
-    (fn, sn, pn), (fp, sp, pp) = [pair_stage(c, params, state, geo, pairs, Forces.zeros(state))
-                                  for c in (narrow, padded)]
+    (fn, sn, pn), (fp, sp, pp) = [_pair_stage(c, params, state, pairs) for c in (narrow, padded)]
     assert int(sn.errors) == 0
     assert int(np.sum(np.asarray(fp.n_contacts))) // 2 > 20
     assert_same_forces(fn, fp, dtype)
