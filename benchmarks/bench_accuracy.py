@@ -4,7 +4,6 @@ analytic solution for a range of time steps, float32 and float64.
     python benchmarks/bench_accuracy.py
 """
 import json
-import time
 
 from _common import machine, write_section
 

@@ -24,7 +24,6 @@ def main():
     ap.add_argument("--no-write", action="store_true")
     args = ap.parse_args()
 
-    from jaxbreak.world.scene import Effects
     from jaxbreak.scenes.impact25 import ImpactOptions, _grid, impact_scene
     from jaxbreak.runner import run_steps
 

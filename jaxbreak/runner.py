@@ -20,7 +20,7 @@ from typing import Callable
 import jax
 import numpy as np
 
-from jaxbreak.broadphase.contact_lists import (allocate_pairs, overflowed, pair_capacity_for, reallocate_pairs,
+from jaxbreak.broadphase.contact_lists import (allocate_pairs, overflowed, pair_capacities_for, reallocate_pairs,
                                               resize_pairs, wall_capacity_for)
 from jaxbreak.core.devices import batch_compiler_options, batch_sharding, check_devices
 from jaxbreak.core.errors import LIST_OVERFLOW, NONFINITE, RETRYABLE, ErrorCode, describe_errors
@@ -304,8 +304,8 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
         # not capped at C x P: the list length must not depend on the slots (growing runs)
         cfg = dataclasses.replace(cfg, wall_capacity=wall_capacity)
     if cfg.pair_buckets is not None:   # polyhedron pairs by size class: capacities measured here
-        cfg = dataclasses.replace(cfg, pair_capacity=pair_capacity_for(cfg, params, state, pairs),
-                                  sat_capacity=pair_capacity_for(cfg, params, state, pairs, narrow=True))
+        pair_capacity, sat_capacity = pair_capacities_for(cfg, params, state, pairs)
+        cfg = dataclasses.replace(cfg, pair_capacity=pair_capacity, sat_capacity=sat_capacity)
     chunk_steps = int(min(chunk_steps, max(n_steps, 1)))
     if frame_every is not None:
         if sample_every is not None:
@@ -397,14 +397,16 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
             cfg = dataclasses.replace(cfg, wall_capacity=_grown_capacity(cfg.wall_capacity,
                                                                          auto_wall_capacity(new_state)))
             grew = True
-        for bit, field, narrow in ((ErrorCode.PAIR_BUCKET_OVERFLOW, "pair_capacity", False),
-                                   (ErrorCode.SAT_OVERFLOW, "sat_capacity", True)):
+        needed = None
+        for bit, field, k in ((ErrorCode.PAIR_BUCKET_OVERFLOW, "pair_capacity", 0),
+                              (ErrorCode.SAT_OVERFLOW, "sat_capacity", 1)):
             if (new_bits & bit) and getattr(cfg, field) is not None:
                 # a size class's list (candidates; those the facing faces leave) was too short:
                 # size every class for 1.5 x the chunk's end (fragments keep appearing; a re-run
                 # costs a compile and a chunk), at least doubling the one that overflowed
-                cfg = dataclasses.replace(cfg, **{field: _grown_capacity(getattr(cfg, field), pair_capacity_for(
-                    cfg, params, new_state, new_pairs, multiplier=1.5, narrow=narrow))})
+                if needed is None:   # one pass over the pairs sizes both lists
+                    needed = pair_capacities_for(cfg, params, new_state, new_pairs, multiplier=1.5)
+                cfg = dataclasses.replace(cfg, **{field: _grown_capacity(getattr(cfg, field), needed[k])})
                 grew = True
         if pairs is not None and bool(overflowed(new_pairs)):
             # a larger neighbour list (from the chunk's start, sized for its end as well)

@@ -31,7 +31,7 @@ from jaxbreak.physics.pair_geometry import centre_line_separated, facing_faces_s
 from jaxbreak.physics.planes import plane_reach
 
 __all__ = ["PairState", "allocate_pairs", "reallocate_pairs", "overflowed", "broad_phase", "pair_entries",
-           "wall_capacity_for", "pair_capacity_for", "resize_pairs", "move_springs"]
+           "wall_capacity_for", "pair_capacity_for", "pair_capacities_for", "resize_pairs", "move_springs"]
 
 
 @jax.tree_util.register_dataclass
@@ -303,36 +303,45 @@ def _class_pairs(cfg, params, state, pstate: PairState):
     return cls[~sep], facing[~sep]
 
 
-def _per_member(fn, cfg, params, state, pstate, **kw):
-    """Replicates: one capacity per class for the whole batch (the largest of the members)."""
-    members = [fn(cfg, params, jax.tree_util.tree_map(lambda x: x[r], state),
-                  jax.tree_util.tree_map(lambda x: x[r], pstate), **kw) for r in range(state.position.shape[0])]
-    return tuple(max(c) for c in zip(*members))
+def pair_capacities_for(cfg, params, state, pstate: PairState, *, multiplier: float = 1.25):
+    """Host: ``(pair_capacity, sat_capacity)``, the capacities of the polyhedron-pair size
+    classes (``cfg.pair_buckets``) for ``state`` and its list, from one pass over its pairs.
+
+    ``pair_capacity`` (``StepConfig.pair_capacity``): per class, the larger of N/16 (N alive
+    particles; spare slots change nothing), 8 and ``multiplier`` x its pairs whose bounding
+    spheres overlap now and that their centre line does not separate (what the step
+    evaluates); ``sat_capacity``: the same for the pairs of each class that the facing faces
+    do not separate either (at least N/64), the full SAT's list.  Each in a size bucket (few
+    distinct compiled steps).  ``(None, None)`` without pair classes.  Replicates (a leading
+    batch axis): one capacity per class for the whole batch, the largest of the members.
+    The step raises ``PAIR_BUCKET_OVERFLOW`` / ``SAT_OVERFLOW`` when a class has more; the
+    runner grows and re-runs."""
+    if cfg.pair_buckets is None or pstate is None:
+        return None, None
+    from jaxbreak.world.state import capacity_bucket
+
+    if state.position.ndim == 3:
+        members = [pair_capacities_for(cfg, params, jax.tree_util.tree_map(lambda x: x[r], state),
+                                       jax.tree_util.tree_map(lambda x: x[r], pstate), multiplier=multiplier)
+                   for r in range(state.position.shape[0])]
+        return tuple(tuple(max(c) for c in zip(*[m[k] for m in members])) for k in (0, 1))
+    cls, facing = _class_pairs(cfg, params, state, pstate)
+    n_live = int(jnp.sum(state.alive))
+    B = len(cfg.pair_buckets)
+
+    def sized(classes, floor):
+        # four steps per octave: a class's pairs cost V_b F_b each, more than a rare re-compile
+        return tuple(capacity_bucket(max(math.ceil(multiplier * int(c)), floor, 8), minimum=8, steps=4)
+                     for c in np.bincount(classes, minlength=B)[:B])
+
+    return sized(cls, math.ceil(n_live / 16)), sized(cls[~facing], math.ceil(n_live / 64))
 
 
 def pair_capacity_for(cfg, params, state, pstate: PairState, *, multiplier: float = 1.25,
                       narrow: bool = False) -> tuple | None:
-    """Host: the capacities of the polyhedron-pair size classes (``cfg.pair_buckets``) for
-    ``state`` and its list: per class, the larger of N/16 (N alive particles; spare slots
-    change nothing), 8 and ``multiplier`` x its pairs whose bounding spheres overlap now and
-    that their centre line does not separate (what the step evaluates), in a size bucket
-    (few distinct compiled steps).  ``narrow``: the second list instead
-    (``StepConfig.sat_capacity``), the pairs of each class that the facing faces do not
-    separate either (at least N/64).  None without pair classes.  The step raises
-    ``PAIR_BUCKET_OVERFLOW`` when a class has more; the runner grows and re-runs."""
-    if cfg.pair_buckets is None or pstate is None:
-        return None
-    from jaxbreak.world.state import capacity_bucket
-
-    if state.position.ndim == 3:
-        return _per_member(pair_capacity_for, cfg, params, state, pstate, multiplier=multiplier, narrow=narrow)
-    cls, facing = _class_pairs(cfg, params, state, pstate)
-    counts = np.bincount(cls[~facing] if narrow else cls, minlength=len(cfg.pair_buckets))
-    n_live = int(jnp.sum(state.alive))
-    floor = math.ceil(n_live / (64 if narrow else 16))
-    # four steps per octave: a class's pairs cost V_b F_b each, more than a rare re-compile
-    return tuple(capacity_bucket(max(math.ceil(multiplier * int(c)), floor, 8), minimum=8, steps=4)
-                 for c in counts[:len(cfg.pair_buckets)])
+    """Host: one of :func:`pair_capacities_for`'s two: the candidates' list, or with
+    ``narrow`` the full SAT's list.  None without pair classes."""
+    return pair_capacities_for(cfg, params, state, pstate, multiplier=multiplier)[1 if narrow else 0]
 
 
 def resize_pairs(pstate: PairState, capacity: int, n_planes: int) -> PairState:

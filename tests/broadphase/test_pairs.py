@@ -1,5 +1,4 @@
 """Particle-particle contacts (issue: bulk flow)."""
-import math
 
 import jax.numpy as jnp
 import numpy as np

@@ -20,7 +20,6 @@ from calibration import gradient as G
 from calibration import impacts as S
 from calibration.force_law import fit_force_law
 from jaxbreak.physics import laws
-from jaxbreak.world import materials as mat
 from jaxbreak.core import quaternion as quat
 from jaxbreak.world.shapes import uv_sphere
 

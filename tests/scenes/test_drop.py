@@ -1,13 +1,10 @@
 """Drop test against analytic contact mechanics (issue: core engine)."""
 import math
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from jaxbreak.physics import laws
-from jaxbreak.world import materials as mat
 from jaxbreak.scenes.drop import DropOptions, analytic_hertz_peak, analytic_hooke, run_drop
 
 

@@ -1,5 +1,4 @@
 """Walls: planes, rectangles, triangle meshes, belts (issue: core engine / bulk flow)."""
-import math
 
 import numpy as np
 import pytest
