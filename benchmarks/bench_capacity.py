@@ -123,8 +123,10 @@ def part_d(n=40, steps=2000):
         stale = dataclasses.replace(pr, nbrs=dataclasses.replace(pr.nbrs, ref_alive=~pr.nbrs.ref_alive))
         return broad_phase(cfg, p, s, particle_geometry(cfg, p, s), stale).spring
 
-    # the same list on full-reach cells (3 x 3 x 3, the grid before half-reach cells)
-    coarse = allocate_pairs(scene, params, st, cell_size=None, active_capacity=pairs.active_slots.shape[0],
+    # the same list on half-reach cells (5 x 5 x 5), sized for this state (the run's list grew
+    # from the unbroken charge)
+    span = 2 * max(s.radius for s in scene.all_shapes) + pairs.nbrs.config.skin
+    coarse = allocate_pairs(scene, params, st, cell_size=span / 2, active_capacity=pairs.active_slots.shape[0],
                             wall_capacity=pairs.wall_slots.shape[0])
     coarse = dataclasses.replace(coarse, spring=pairs.spring, partner=pairs.partner) \
         if coarse.nbrs.idx.shape == pairs.nbrs.idx.shape else coarse
@@ -133,7 +135,7 @@ def part_d(n=40, steps=2000):
         "broad phase, no rebuild": timed(lambda p, s, pr: broad_phase(cfg, p, s, particle_geometry(cfg, p, s), pr).spring,
                                          params, st, pairs),
         "broad phase, rebuild": timed(rebuild, params, st, pairs),
-        "broad phase, rebuild, full-reach cells": timed(rebuild, params, st, coarse),
+        "broad phase, rebuild, half-reach cells sized for the state": timed(rebuild, params, st, coarse),
         "walls": timed(lambda p, s, pr: wall_stage(cfg, p, s, particle_geometry(cfg, p, s), pr,
                                                    Forces.zeros(s))[0].force, params, st, pairs),
         "pairs by size class": timed(pairs_only(cfg), params, st, pairs),
@@ -147,7 +149,7 @@ def part_d(n=40, steps=2000):
             "events": int(st.breakage_events), "compiles": res.timings.get("compiles"),
             "neighbors_K": int(pairs.nbrs.idx.shape[1]), "cell_reach": pairs.nbrs.config.reach,
             "candidates_per_row": (2 * pairs.nbrs.config.reach + 1) ** 2 * pairs.nbrs.config.cell_capacity,
-            "candidates_per_row_full_reach": (2 * coarse.nbrs.config.reach + 1) ** 2 * coarse.nbrs.config.cell_capacity, "active_pairs": int(pairs.max_active),
+            "candidates_per_row_half_reach": (2 * coarse.nbrs.config.reach + 1) ** 2 * coarse.nbrs.config.cell_capacity, "active_pairs": int(pairs.max_active),
             "pair_buckets": [list(b) for b in cfg.pair_buckets], "pair_capacity": list(cfg.pair_capacity),
             "sat_capacity": None if cfg.sat_capacity is None else list(cfg.sat_capacity),
             "rebuilds_per_step": rebuilds, "stages_ms": stages, "timings": res.timings,
@@ -185,8 +187,9 @@ def part_c(shatter_timeout, only=None):
         if only is not None and name not in only:
             continue
         for temp in ("cold", "warm"):
-            if name == "shatter" and temp == "warm" and rows.get(("shatter", "cold"), {}).get("timeout"):
-                continue
+            cold = rows.get(("shatter", "cold"), {})
+            if name == "shatter" and temp == "warm" and (cold.get("timeout") or cold.get("wall_s", 0) > 600):
+                continue   # stopped, or so long that the compile a warm cache saves is a small part
             if temp == "cold" and name != "impact25 --replicates 40":
                 import shutil
                 shutil.rmtree(cache, ignore_errors=True)
@@ -273,10 +276,12 @@ def main():
                   + (f"; the facing-face test before the full SAT: "
                      f"{x['stages_ms']['pairs by size class, no facing-face test'] / x['stages_ms']['pairs by size class']:.1f}x"
                      if 'pairs by size class, no facing-face test' in x['stages_ms'] else "")
-                  + (f"; a list rebuild on half-reach cells ({x['candidates_per_row']} candidates per row) against "
-                     f"full-reach cells ({x['candidates_per_row_full_reach']}): "
-                     f"{x['stages_ms']['broad phase, rebuild, full-reach cells'] / x['stages_ms']['broad phase, rebuild']:.1f}x"
-                     if 'broad phase, rebuild, full-reach cells' in x['stages_ms'] else "") + ".", ""]
+                  + (f"; a list rebuild on half-reach cells (5 x 5 x 5) sized for the state "
+                     f"({x['candidates_per_row_half_reach']} candidates per row) takes "
+                     f"{x['stages_ms']['broad phase, rebuild, half-reach cells sized for the state'] / x['stages_ms']['broad phase, rebuild']:.2f}x "
+                     f"the time of one on the run's full-reach cells ({x['candidates_per_row']})"
+                     if 'broad phase, rebuild, half-reach cells sized for the state' in x['stages_ms'] else "")
+                  + ".", ""]
     if e is not None:
         step_s = e["stages_ms"]["whole step (run_steps, 20 steps)"] / 1e3
         lines += [f"At (e)'s cost per step the default shatter run (29 563 steps) would take about "

@@ -67,7 +67,7 @@ def _skin(scene) -> float:
 
 def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=None,
                    capacity_multiplier: float = 1.5, active_capacity="auto", wall_capacity="auto",
-                   cell_size="auto") -> PairState:
+                   cell_size=None) -> PairState:
     """Host side: size and build the first neighbour list for ``state``.
 
     Args:
@@ -81,19 +81,16 @@ def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=No
         (entries within reach of a plane + skin/2); "auto": the larger of N/8 and
         ``capacity_multiplier`` x the current count; None: the wall stage selects its
         entries itself every step.  Overflow sets ``WALL_LIST_OVERFLOW``.
-      cell_size: the grid's cell [m] (``neighbors.allocate``); "auto": half the largest
-        pair reach 2 r_max + skin (a 5 x 5 x 5 stencil) when the scene's bounding radii
-        differ by more than 2x (fragments beside their parents), else the full reach
-        (3 x 3 x 3 cells); None: the full reach.
+      cell_size: the grid's cell [m] (``neighbors.allocate``); None: the largest pair reach
+        2 r_max + skin (a 3 x 3 x 3 stencil).  Half of it (5 x 5 x 5) holds ~30 % fewer
+        candidates per row on a breaking charge's final state when sized for it, but a run
+        grows the cell capacity from the unbroken start in doublings and ends with longer
+        rows than the full reach (docs/benchmarks.md (d): a rebuild 125 ms against 48 ms).
     """
     radius = np.asarray(_radii(params, state))
     lo, hi = (None, None) if scene.domain is None else scene.domain
     radii = [s.radius for s in scene.all_shapes]
     skin = _skin(scene)
-    # polydisperse: half-reach cells hold ~30 % fewer candidates per row than full-reach
-    # ones (a breaking charge's list build: 255 -> 184 ms, docs/benchmarks.md (e))
-    if isinstance(cell_size, str) and cell_size == "auto":
-        cell_size = 0.5 * (2 * max(radii) + skin) if max(radii) > 2 * min(radii) else None
     nbrs = nb.allocate(np.asarray(state.position), radius, np.asarray(state.alive), skin=skin,
                        half=True, capacity_multiplier=capacity_multiplier, box_lower=lo, box_upper=hi,
                        max_radius=max(radii), cell_size=cell_size,
@@ -144,8 +141,12 @@ def reallocate_pairs(scene, params, state, old: PairState, start: PairState | No
     cfg = old.nbrs.config
     err = int(old.nbrs.error)
     grow_list = bool(err & (nb.OVERFLOW_BITS & ~(ErrorCode.CONTACT_OVERFLOW | ErrorCode.WALL_LIST_OVERFLOW)))
-    k = 2 * cfg.max_neighbors if grow_list else cfg.max_neighbors
-    cells = (2 if grow_list else 1) * cfg.cell_capacity if cfg.method == "cell" else None
+    # double only what overflowed (a full cell also truncates the row counts, so K is then
+    # taken from the end state's measurement below, not doubled blindly: doubling both made a
+    # breaking charge's rows 2.4x longer than needed)
+    other = bool(err & nb.RADIUS_OVERFLOW)
+    k = (2 if err & nb.NEIGHBOR_OVERFLOW or other else 1) * cfg.max_neighbors
+    cells = (2 if err & nb.CELL_OVERFLOW or other else 1) * cfg.cell_capacity if cfg.method == "cell" else None
 
     def grown(slots, seen, bit):
         if slots is None:

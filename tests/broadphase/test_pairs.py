@@ -90,3 +90,27 @@ def test_runner_recovers_from_neighbour_overflow_and_matches_its_twin():
     assert small.reallocations >= 1 and big.reallocations == 0
     np.testing.assert_allclose(np.asarray(small.state.position), np.asarray(big.state.position), atol=1e-12)
     np.testing.assert_allclose(np.asarray(small.state.velocity), np.asarray(big.state.velocity), atol=1e-9)
+
+
+def test_reallocation_doubles_only_the_size_that_overflowed():
+    """A full cell segment truncates the row counts too, so after a cell overflow the width K
+    is re-measured (on the chunk's end state), not doubled with it; a K overflow doubles K
+    and keeps the cell capacity."""
+    import dataclasses
+
+    from jaxbreak.broadphase import neighbors as nb
+    from jaxbreak.broadphase.contact_lists import allocate_pairs, reallocate_pairs
+
+    scene = pair_scene([sphere(0.02)], dt=1.5e-5)
+    g = np.arange(4) * 0.021       # within reach of their lattice neighbours (2 r + skin = 0.022)
+    pos = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    st = scene.make_state(capacity=300, position=pos)     # > 256 slots: the cell method
+    params = scene.params()
+    pairs = allocate_pairs(scene, params, st)
+    K, L = pairs.nbrs.config.max_neighbors, pairs.nbrs.config.cell_capacity
+    assert pairs.nbrs.config.method == "cell" and K > 1
+    flagged = lambda bit: dataclasses.replace(pairs, nbrs=dataclasses.replace(pairs.nbrs, error=jnp.asarray(bit, jnp.int32)))
+    cells = reallocate_pairs(scene, params, st, flagged(nb.CELL_OVERFLOW), end_state=st).nbrs.config
+    assert (cells.cell_capacity, cells.max_neighbors) == (2 * L, K)
+    width = reallocate_pairs(scene, params, st, flagged(nb.NEIGHBOR_OVERFLOW), end_state=st).nbrs.config
+    assert (width.cell_capacity, width.max_neighbors) == (L, 2 * K)
