@@ -82,10 +82,9 @@ def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=No
         ``capacity_multiplier`` x the current count; None: the wall stage selects its
         entries itself every step.  Overflow sets ``WALL_LIST_OVERFLOW``.
       cell_size: the grid's cell [m] (``neighbors.allocate``); None: the largest pair reach
-        2 r_max + skin (a 3 x 3 x 3 stencil).  Half of it (5 x 5 x 5) holds ~30 % fewer
-        candidates per row on a breaking charge's final state when sized for it, but a run
-        grows the cell capacity from the unbroken start in doublings and ends with longer
-        rows than the full reach (docs/benchmarks.md (d): a rebuild 125 ms against 48 ms).
+        2 r_max + skin (a 3 x 3 x 3 stencil).  Half of it (5 x 5 x 5), sized for the state,
+        took 0.85x the rebuild time of the run's full-reach list on the 160-particle breaking
+        charge and 1.32x on the 40-particle one (docs/benchmarks.md (d), (e)): not a default.
     """
     radius = np.asarray(_radii(params, state))
     lo, hi = (None, None) if scene.domain is None else scene.domain
