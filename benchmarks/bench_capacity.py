@@ -139,6 +139,8 @@ def part_d(n=40, steps=2000):
         "walls": timed(lambda p, s, pr: wall_stage(cfg, p, s, particle_geometry(cfg, p, s), pr,
                                                    Forces.zeros(s))[0].force, params, st, pairs),
         "pairs by size class": timed(pairs_only(cfg), params, st, pairs),
+        "pairs by size class, no separation cache": timed(pairs_only(cfg), params, st,
+                                                          dataclasses.replace(pairs, gap=None, seen_key=None)),
         "pairs by size class, no facing-face test": timed(pairs_only(dataclasses.replace(cfg, sat_capacity=None)),
                                                           params, st, pairs),
         "pairs, one padded table": timed(pairs_only(padded), params, st, pairs),
@@ -276,6 +278,9 @@ def main():
                   + (f"; the facing-face test before the full SAT: "
                      f"{x['stages_ms']['pairs by size class, no facing-face test'] / x['stages_ms']['pairs by size class']:.1f}x"
                      if 'pairs by size class, no facing-face test' in x['stages_ms'] else "")
+                  + (f"; the separation cache: "
+                     f"{x['stages_ms']['pairs by size class, no separation cache'] / x['stages_ms']['pairs by size class']:.1f}x"
+                     if 'pairs by size class, no separation cache' in x['stages_ms'] else "")
                   + (f"; a list rebuild on half-reach cells (5 x 5 x 5) sized for the state "
                      f"({x['candidates_per_row_half_reach']} candidates per row) takes "
                      f"{x['stages_ms']['broad phase, rebuild, half-reach cells sized for the state'] / x['stages_ms']['broad phase, rebuild']:.2f}x "

@@ -6,7 +6,7 @@ Runs the shatter test's charge (``--particles``, defaults otherwise) for ``--ste
 through the runner (lists grown as needed), then traces ``--profile-steps`` more steps of
 the compiled chunk with ``jax.profiler`` and sums the time of every XLA kernel by the
 named scope of the step it belongs to (``jaxbreak.step.make_step`` names each stage:
-``geometry``, ``broad_phase``, ``walls``, ``pairs`` with ``entries``, ``geometry``,
+``geometry``, ``broad_phase``, ``walls``, ``pairs`` with ``entries``, ``separation_cache``, ``geometry``,
 ``pair_class<b>``, ``respond``; ``integrate``, ``breakage``, ``checks``).  The kernel ->
 scope map comes from the compiled module's HLO text (each op's ``op_name`` metadata).
 Prints milliseconds per step; kernels of a neighbour-list rebuild are counted in
@@ -35,7 +35,7 @@ from jaxbreak.world.state import capacity_bucket
 
 #: the named scopes of the step and of the pair stage (jaxbreak.step, jaxbreak.step.pairs)
 STAGES = ("geometry", "broad_phase", "walls", "pairs", "integrate", "breakage", "feed", "checks")
-PAIR_PARTS = ("entries", "geometry", "respond")
+PAIR_PARTS = ("entries", "separation_cache", "geometry", "respond")
 
 
 def scope_of(op_name: str) -> str:

@@ -31,7 +31,8 @@ from jaxbreak.physics.pair_geometry import centre_line_separated, facing_faces_s
 from jaxbreak.physics.planes import plane_reach
 
 __all__ = ["PairState", "allocate_pairs", "reallocate_pairs", "overflowed", "broad_phase", "pair_entries",
-           "wall_capacity_for", "pair_capacity_for", "pair_capacities_for", "resize_pairs", "move_springs"]
+           "wall_capacity_for", "pair_capacity_for", "pair_capacities_for", "resize_pairs", "move_springs",
+           "move_history"]
 
 
 @jax.tree_util.register_dataclass
@@ -48,6 +49,11 @@ class PairState:
     wall_slots: jax.Array | None = None    # (M_w,) int32 particle-plane entries (flat i P + p) within
     #                                         reach of a plane + skin/2 at the last build; None: per step
     max_wall: jax.Array | None = None      # int32 scalar: most such entries seen (for sizing)
+    gap: jax.Array | None = None           # (C, K) separation cache [m]: a proven lower bound of the
+    #                                         distance of row i's k-th pair, less the motion since
+    #                                         (jaxbreak.step.pairs); 0 = unknown; None: no cache
+    seen_key: jax.Array | None = None      # (C, 2) uint32: each slot's key when ``gap`` was last
+    #                                         updated (a new particle in a slot has a new key)
 
     @property
     def config(self):
@@ -67,7 +73,7 @@ def _skin(scene) -> float:
 
 def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=None,
                    capacity_multiplier: float = 1.5, active_capacity="auto", wall_capacity="auto",
-                   cell_size=None) -> PairState:
+                   cell_size=None, separation_cache: bool | None = None) -> PairState:
     """Host side: size and build the first neighbour list for ``state``.
 
     Args:
@@ -85,6 +91,10 @@ def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=No
         2 r_max + skin (a 3 x 3 x 3 stencil).  Half of it (5 x 5 x 5), sized for the state,
         took 0.85x the rebuild time of the run's full-reach list on the 160-particle breaking
         charge and 1.32x on the 40-particle one (docs/benchmarks.md (d), (e)): not a default.
+      separation_cache: carry the pairs' proven separations (``PairState.gap``,
+        :mod:`jaxbreak.step.pairs`), so that a polyhedron pair is tested again only once the
+        two bodies may have moved that far; None: where polyhedron pairs are tested by size
+        class (the fast SAT of a scene of parents and fragments), which is where it is used.
     """
     radius = np.asarray(_radii(params, state))
     lo, hi = (None, None) if scene.domain is None else scene.domain
@@ -108,9 +118,15 @@ def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=No
     wall_capacity = resolve_capacity(wall_capacity, "wall_capacity", lambda: max(
         math.ceil(n_live / 8), math.ceil(capacity_multiplier * reach()), 1) if P else None)
     wall_slots = None if not (P and wall_capacity) else jnp.full((min(wall_capacity, C * P),), C * P, jnp.int32)
+    if separation_cache is None:
+        separation_cache = scene._pair_buckets()[0] is not None
+    if separation_cache not in (True, False):
+        raise ValueError(f"separation_cache must be True, False or None, got {separation_cache!r}")
     pstate = PairState(nbrs=nbrs, spring=jnp.zeros((C, K, 3), state.dtype), partner=nbrs.idx,
                        active_slots=slots, max_active=jnp.zeros((), jnp.int32),
-                       wall_slots=wall_slots, max_wall=jnp.zeros((), jnp.int32))
+                       wall_slots=wall_slots, max_wall=jnp.zeros((), jnp.int32),
+                       gap=jnp.zeros((C, K), state.dtype) if separation_cache else None,
+                       seen_key=jnp.asarray(state.key) if separation_cache else None)
     return _build_wall_list(params, pstate, state.position, jnp.asarray(radius), state.alive)
 
 
@@ -161,10 +177,11 @@ def reallocate_pairs(scene, params, state, old: PairState, start: PairState | No
             cells = max(cells, ahead.nbrs.config.cell_capacity)
     new = allocate_pairs(scene, params, state, max_neighbors=k, cell_capacity=cells,
                          active_capacity=grown(old.active_slots, old.max_active, ErrorCode.CONTACT_OVERFLOW),
-                         wall_capacity=grown(old.wall_slots, old.max_wall, ErrorCode.WALL_LIST_OVERFLOW))
+                         wall_capacity=grown(old.wall_slots, old.max_wall, ErrorCode.WALL_LIST_OVERFLOW),
+                         separation_cache=old.gap is not None)
     if start is not None:
-        spring = move_springs(start.spring, start.partner, start.active_slots, new.nbrs.idx)
-        new = dataclasses.replace(new, spring=spring)
+        spring, gap = move_history(start, new.nbrs.idx)
+        new = dataclasses.replace(new, spring=spring, gap=gap, seen_key=start.seen_key)
     return new
 
 
@@ -173,7 +190,7 @@ def overflowed(pstate: PairState):
 
 
 def move_springs(spring, partner, flat, new_idx):
-    """The springs of a list (``spring`` (C, K, 3), ``partner`` (C, K)) moved to the same
+    """The springs of a list (``spring`` (C, K, d), ``partner`` (C, K)) moved to the same
     pairs of a new list ``new_idx`` (C, K'), any width; pairs not in the new list are
     dropped (they were not touching: the new list holds every pair within reach).
 
@@ -182,7 +199,8 @@ def move_springs(spring, partner, flat, new_idx):
     (its owner's, :func:`~jaxbreak.broadphase.neighbors.owner_row`) of both lists, so each
     spring is looked up in its own row of the new list:
     M K' compares, not C K K' (50 M for 2 000 slots of 160 fragments' neighbours: the
-    cost of every rebuild of a breaking charge).
+    cost of every rebuild of a breaking charge).  Any per-pair payload moves the same way
+    (the separation cache: :func:`move_history`).
     """
     C, K = partner.shape
     K_new = new_idx.shape[1]
@@ -195,8 +213,20 @@ def move_springs(spring, partner, flat, new_idx):
     hit = new_idx[i] == j[:, None]                                              # (M, K')
     found = live & (j < C) & jnp.any(hit, axis=1)
     dest = jnp.where(found, i.astype(jnp.int32) * K_new + jnp.argmax(hit, axis=1).astype(jnp.int32), C * K_new)
-    moved = jnp.zeros((C * K_new, 3), spring.dtype).at[dest].set(spring.reshape(-1, 3)[f], mode="drop")
-    return moved.reshape(C, K_new, 3)
+    d = spring.shape[2:]
+    moved = jnp.zeros((C * K_new,) + d, spring.dtype).at[dest].set(spring.reshape((-1,) + d)[f], mode="drop")
+    return moved.reshape((C, K_new) + d)
+
+
+def move_history(pstate: "PairState", new_idx):
+    """``(spring, gap)``: the pair history of ``pstate`` (tangential springs and, with a
+    separation cache, the proven gaps; else None) moved to the list ``new_idx`` (C, K')
+    in one pass (:func:`move_springs`)."""
+    if pstate.gap is None:
+        return move_springs(pstate.spring, pstate.partner, pstate.active_slots, new_idx), None
+    both = jnp.concatenate([pstate.spring, pstate.gap[..., None].astype(pstate.spring.dtype)], axis=-1)
+    moved = move_springs(both, pstate.partner, pstate.active_slots, new_idx)
+    return moved[..., :3], moved[..., 3].astype(pstate.gap.dtype)
 
 
 def _bounding_overlap(idx, position, bounding_radius, alive):
@@ -235,8 +265,8 @@ def broad_phase(cfg, params, state, geo, pstate: PairState) -> PairState:
     nbrs = nb.maybe_update(pstate.nbrs, state.position, geo.radius, state.alive)
 
     def rebuilt():
-        spring = move_springs(pstate.spring, pstate.partner, pstate.active_slots, nbrs.idx)
-        new = dataclasses.replace(pstate, nbrs=nbrs, spring=spring, partner=nbrs.idx)
+        spring, gap = move_history(pstate, nbrs.idx)
+        new = dataclasses.replace(pstate, nbrs=nbrs, spring=spring, gap=gap, partner=nbrs.idx)
         return _build_wall_list(params, new, state.position, geo.radius, state.alive)
 
     return jax.lax.cond(nbrs.build_count != pstate.nbrs.build_count, rebuilt,
@@ -282,7 +312,8 @@ def _pair_tests(features, pair_bucket, sid, rot, pos, i, j, buckets):
 
 def _class_pairs(cfg, params, state, pstate: PairState):
     """Host: (class, facing-faces separated) (E,) numpy arrays of the polyhedron pairs the
-    step evaluates now: bounding spheres overlapping, not separated along the centre line."""
+    step evaluates now: bounding spheres overlapping, no separation in the cache (if the
+    list has one), not separated along the centre line."""
     from jaxbreak.world.state import capacity_bucket
 
     shapes = params.shapes
@@ -291,6 +322,8 @@ def _class_pairs(cfg, params, state, pstate: PairState):
     sid_j = pad_row(sid)[idx]
     over = _bounding_overlap(idx, state.position, shapes.radius[sid], state.alive)
     over = over & ~shapes.is_sphere[sid][:, None] & ~shapes.is_sphere[sid_j]
+    if pstate.gap is not None:   # pairs whose separation is proven are not tested (step.pairs)
+        over = over & (pstate.gap <= 0)
     rows, cols = np.nonzero(np.asarray(over))
     n = len(rows)
     size = capacity_bucket(max(n, 1), minimum=256)          # few distinct lengths: few compiles
@@ -378,4 +411,6 @@ def resize_pairs(pstate: PairState, capacity: int, n_planes: int) -> PairState:
         ref_alive=rows(nbrs.ref_alive, False), config=nb.config_with_capacity(nbrs.config, capacity))
     return dataclasses.replace(
         pstate, nbrs=new_nbrs, spring=rows(pstate.spring, 0), partner=partners(pstate.partner),
-        active_slots=flat(pstate.active_slots, K), wall_slots=flat(pstate.wall_slots, n_planes))
+        active_slots=flat(pstate.active_slots, K), wall_slots=flat(pstate.wall_slots, n_planes),
+        gap=None if pstate.gap is None else rows(pstate.gap, 0),
+        seen_key=None if pstate.seen_key is None else rows(pstate.seen_key, 0))

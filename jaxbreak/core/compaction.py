@@ -12,7 +12,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["pad_row", "compact_mask", "scatter_rows", "inclusive_prefix_sum", "row_prefix_sum"]
+__all__ = ["pad_row", "compact_mask", "scatter_rows", "inclusive_prefix_sum", "row_prefix_sum", "map_filled"]
 
 
 def pad_row(x):
@@ -92,3 +92,33 @@ def compact_mask(mask, capacity: int):
 def scatter_rows(index, values, n: int):
     """(n, D) sums of the rows of ``values`` (E, D) by ``index`` (E,); index n is dropped."""
     return jnp.zeros((n, values.shape[1]), values.dtype).at[index].add(values, mode="drop")
+
+
+def map_filled(fn, entries, count, chunk: int):
+    """``fn`` over the first ``count`` entries of a compacted list, in chunks: the cost of
+    what is in the list, not of its capacity.
+
+    ``entries`` (M,) int32 a list from :func:`compact_mask` (its first ``count`` entries
+    real, the rest sentinels); ``fn`` maps a chunk of entries (chunk,) to a pytree of
+    (chunk, ...) arrays and must give, for a sentinel entry, what the caller treats as
+    nothing (the sentinel's output is used for every entry past ``count``).  Returns the
+    pytree for all M entries.  Only ceil(count / chunk) chunks are evaluated (a
+    ``fori_loop`` with a traced trip count), so a list sized for the busiest step of a run
+    (a breaking charge's burst of new fragment pairs) costs each step only its own pairs.
+    With M <= ``chunk``: one call, no loop.
+    """
+    M = entries.shape[0]
+    if M <= chunk:
+        return fn(entries)
+    n = -(-M // chunk)
+    padded = jnp.concatenate([entries, jnp.broadcast_to(entries[-1:], (n * chunk - M,))])
+    empty = fn(padded[-1:])   # a sentinel's output (the list is padded with sentinels)
+    init = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n * chunk,) + x.shape[1:]), empty)
+
+    def body(k, acc):
+        rows = jax.lax.dynamic_slice_in_dim(padded, k * chunk, chunk)
+        return jax.tree_util.tree_map(lambda a, o: jax.lax.dynamic_update_slice_in_dim(a, o, k * chunk, 0),
+                                      acc, fn(rows))
+
+    out = jax.lax.fori_loop(0, (jnp.minimum(count, M) + chunk - 1) // chunk, body, init)
+    return jax.tree_util.tree_map(lambda a: a[:M], out)

@@ -14,12 +14,18 @@ import jax
 import jax.numpy as jnp
 
 from jaxbreak.core import quaternion as quat
-from jaxbreak.core.compaction import compact_mask, pad_row
+from jaxbreak.core.compaction import compact_mask, map_filled, pad_row
 from jaxbreak.core.errors import ErrorCode
 from jaxbreak.physics import narrowphase as nph
 
-__all__ = ["face_sat_contact", "pair_contacts", "bucketed_face_sat", "centre_line_separated", "support_upper",
-           "facing_faces_separated", "cube_cell"]
+__all__ = ["face_sat_contact", "pair_contacts", "bucketed_face_sat", "centre_line_gap", "centre_line_separated",
+           "support_upper", "facing_faces_gap", "facing_faces_separated", "cube_cell"]
+
+
+#: pairs per chunk of a size class's list: only the chunks that hold pairs are evaluated
+#: (:func:`jaxbreak.core.compaction.map_filled`), so a list sized for a breaking charge's
+#: busiest step costs each step only the pairs it has
+PAIR_CHUNK = 512
 
 
 def face_sat_contact(fa, fb):
@@ -74,28 +80,39 @@ def support_upper(bound, sid, w):
     return bound[sid, cube_cell(w, math.isqrt(bound.shape[1] // 6))]
 
 
-def centre_line_separated(bound, sid_a, sid_b, rotation_a, rotation_b, x_a, x_b):
-    """(E,) bool: the line through the two centres separates polyhedra A and B, proved with
-    upper bounds of their supports along it (:func:`support_upper`), so the pair cannot touch.
+def centre_line_gap(bound, sid_a, sid_b, rotation_a, rotation_b, x_a, x_b):
+    """(E,) [m]: a lower bound of the distance between polyhedra A and B along the line
+    through their centres, from upper bounds of their supports along it
+    (:func:`support_upper`): positive means separated (a proof), anything else proves nothing.
 
     ``bound`` (S, 6 n^2) support-bound table, ``sid_*`` (E,) shape ids, ``rotation_*``
-    (E, 3, 3), ``x_*`` (E, 3) [m].  A pass proves nothing (the face SAT decides).  It is the
-    cheap exit of the fast pair test: the bounding spheres of Voronoi fragments are loose,
-    and in a breaking charge most pairs whose spheres overlap are separated along their
-    centre line (2.6 % touch), found here at the cost of a bounding-sphere test instead of
-    the V_b F_a + V_a F_b dot products of the face SAT.  Coincident centres: never separated.
-    """
+    (E, 3, 3), ``x_*`` (E, 3) [m].  Coincident centres: -inf (never separated)."""
     d = x_b - x_a
     dist = jnp.sqrt(quat.dot3(d, d))
     u = d / jnp.maximum(dist, jnp.finfo(d.dtype).tiny)[:, None]
     reach = support_upper(bound, sid_a, quat.matvec_t(rotation_a, u)) + support_upper(
         bound, sid_b, quat.matvec_t(rotation_b, -u))
-    return (reach < dist) & (dist > 0)
+    return jnp.where(dist > 0, dist - reach, -jnp.inf)
 
 
-def facing_faces_separated(features, sid_a, sid_b, rotation_a, rotation_b, x_a, x_b, n_vertices=None):
-    """(E,) bool: the face of A that faces B (along u, from A's centre to B's) or the face of
-    B that faces A separates the pair.
+def centre_line_separated(bound, sid_a, sid_b, rotation_a, rotation_b, x_a, x_b):
+    """(E,) bool: the line through the two centres separates polyhedra A and B, proved with
+    upper bounds of their supports along it (:func:`centre_line_gap` > 0), so the pair
+    cannot touch.
+
+    A pass proves nothing (the face SAT decides).  It is the cheap exit of the fast pair
+    test: the bounding spheres of Voronoi fragments are loose, and in a breaking charge most
+    pairs whose spheres overlap are separated along their centre line (2.6 % touch), found
+    here at the cost of a bounding-sphere test instead of the V_b F_a + V_a F_b dot products
+    of the face SAT.  Coincident centres: never separated.
+    """
+    return centre_line_gap(bound, sid_a, sid_b, rotation_a, rotation_b, x_a, x_b) > 0
+
+
+def facing_faces_gap(features, sid_a, sid_b, rotation_a, rotation_b, x_a, x_b, n_vertices=None):
+    """(E,) [m]: how far the face of A that faces B (along u, from A's centre to B's) or the
+    face of B that faces A separates the pair (the larger of the two; positive: separated by
+    at least that distance, a proof; anything else proves nothing).
 
     ``features``: the shape table's features (body frame); ``sid_*`` (E,) shape ids,
     ``rotation_*`` (E, 3, 3), ``x_*`` (E, 3) [m]; ``n_vertices``: a size class's vertex
@@ -104,9 +121,7 @@ def facing_faces_separated(features, sid_a, sid_b, rotation_a, rotation_b, x_a, 
     :func:`jaxbreak.physics.features.facing_face_table`).  Two of the face SAT's axes, so a
     pair separated here has a negative face-SAT depth too (no force either way).  Evaluated
     in the body frames: V_a + V_b dot products and no transformed vertex, instead of the
-    full SAT's V_b F_a + V_a F_b.  In a breaking charge it separates ~98 % of the pairs that
-    pass the centre-line exit and do not touch (measured on the 40-particle shatter test),
-    so the full SAT runs on the few per cent that touch or nearly do.
+    full SAT's V_b F_a + V_a F_b.
     """
     verts = features["vertices"][:, :n_vertices]
     table = features["facing_face"]
@@ -114,15 +129,25 @@ def facing_faces_separated(features, sid_a, sid_b, rotation_a, rotation_b, x_a, 
     u = x_b - x_a
 
     def beyond(sid_f, rot_f, x_f, sid_v, rot_v, x_v, direction):
-        """The face of shape f facing along ``direction`` has every vertex of shape v outside it."""
+        """How far every vertex of shape v lies outside the face of shape f facing along ``direction``."""
         k = table[sid_f, cube_cell(quat.matvec_t(rot_f, direction), cells)]
         n = quat.matvec(rot_f, features["face_normals"][sid_f, k])                   # world
         offset = features["face_offsets"][sid_f, k] + quat.dot3(n, x_f)
         lowest = jnp.min(quat.dot3(verts[sid_v], quat.matvec_t(rot_v, n)[:, None, :]), axis=1) + quat.dot3(n, x_v)
-        return lowest > offset
+        return lowest - offset
 
-    return (beyond(sid_a, rotation_a, x_a, sid_b, rotation_b, x_b, u)
-            | beyond(sid_b, rotation_b, x_b, sid_a, rotation_a, x_a, -u))
+    return jnp.maximum(beyond(sid_a, rotation_a, x_a, sid_b, rotation_b, x_b, u),
+                       beyond(sid_b, rotation_b, x_b, sid_a, rotation_a, x_a, -u))
+
+
+def facing_faces_separated(features, sid_a, sid_b, rotation_a, rotation_b, x_a, x_b, n_vertices=None):
+    """(E,) bool: the facing faces separate the pair (:func:`facing_faces_gap` > 0).
+
+    In a breaking charge this separates ~98 % of the pairs that pass the centre-line exit
+    and do not touch (measured on the 40-particle shatter test), so the full SAT runs on the
+    few per cent that touch or nearly do.
+    """
+    return facing_faces_gap(features, sid_a, sid_b, rotation_a, rotation_b, x_a, x_b, n_vertices) > 0
 
 
 def fast_features(features, sid, rotation, position, n_vertices: int, n_faces: int):
@@ -137,7 +162,7 @@ def fast_features(features, sid, rotation, position, n_vertices: int, n_faces: i
             "vertex_mask": features["vertex_mask"][:, :n_vertices][sid]}
 
 
-def bucketed_face_sat(cfg, params, state, geo, i, j, evaluate):
+def bucketed_face_sat(cfg, params, state, geo, i, j, evaluate, *, separation: bool = False):
     """The fast polyhedron test of E pairs by size class (``cfg.pair_buckets``).
 
     A pair belongs to the class of its larger shape and is evaluated with that class's
@@ -152,7 +177,11 @@ def bucketed_face_sat(cfg, params, state, geo, i, j, evaluate):
 
     Returns ``depth`` (E,), ``normal`` (E, 3), ``point`` (E, 3) and ``overflow`` (int32
     error bits: ``PAIR_BUCKET_OVERFLOW`` when a class had more pairs than its capacity,
-    ``SAT_OVERFLOW`` when more survived the facing faces than its full-SAT capacity).
+    ``SAT_OVERFLOW`` when more survived the facing faces than its full-SAT capacity); with
+    ``separation`` also ``gap`` (E,) [m]: the largest separation the tests run on each
+    evaluated pair proved (centre line, facing faces, minus the face-SAT depth), 0 where none
+    did (touching, not evaluated) — what the separation cache keeps
+    (:mod:`jaxbreak.step.pairs`).
     """
     E = i.shape[0]
     dtype = state.position.dtype
@@ -161,7 +190,9 @@ def bucketed_face_sat(cfg, params, state, geo, i, j, evaluate):
     bucket = params.shapes.pair_bucket
     cls = jnp.maximum(bucket[sid[i]], bucket[sid[j]])
     feats = params.shapes.features
-    evaluate = evaluate & ~centre_line_separated(feats["support_bound"], sid[i], sid[j], rot[i], rot[j], pos[i], pos[j])
+    centre_gap = centre_line_gap(feats["support_bound"], sid[i], sid[j], rot[i], rot[j], pos[i], pos[j])
+    gap = jnp.where(evaluate, jnp.maximum(centre_gap, 0), 0).astype(dtype) if separation else None
+    evaluate = evaluate & ~(centre_gap > 0)
     depth = jnp.full((E,), -1, dtype)
     normal = jnp.zeros((E, 3), dtype)
     point = jnp.zeros((E, 3), dtype)
@@ -172,25 +203,35 @@ def bucketed_face_sat(cfg, params, state, geo, i, j, evaluate):
         with jax.named_scope(f"pair_class{b}"):   # profiles name each class's cost
             sel, count = compact_mask((evaluate & (cls == b))[:, None], capacity)     # indices into E
             overflow = overflow | bit(count > capacity, ErrorCode.PAIR_BUCKET_OVERFLOW)
-            ii, jj = pad_row(i)[sel], pad_row(j)[sel]
             if narrow is not None:   # the facing faces first: the full SAT only where they do not separate
-                keep = (sel < E) & ~facing_faces_separated(feats, sid[ii], sid[jj], rot[ii], rot[jj], pos[ii], pos[jj], nv)
-                sub, n_sub = compact_mask(keep[:, None], narrow)                      # indices into sel
-                overflow = overflow | bit(n_sub > narrow, ErrorCode.SAT_OVERFLOW)
+                facing_gap = map_filled(lambda e: facing_faces_gap(
+                    feats, sid[i[e]], sid[j[e]], rot[i[e]], rot[j[e]], pos[i[e]], pos[j[e]], nv),
+                    jnp.minimum(sel, E - 1), count, PAIR_CHUNK)
+                if separation:
+                    gap = gap.at[sel].max(jnp.maximum(facing_gap, 0), mode="drop")
+                keep = (sel < E) & ~(facing_gap > 0)
+                sub, count = compact_mask(keep[:, None], narrow)                      # indices into sel
+                overflow = overflow | bit(count > narrow, ErrorCode.SAT_OVERFLOW)
                 sel = jnp.where(sub < capacity, sel[jnp.minimum(sub, capacity - 1)], E)
-                ii, jj = pad_row(i)[sel], pad_row(j)[sel]
             side = lambda k: fast_features(feats, sid[k], rot[k], pos[k], nv, nf)
-            d, n, p = jax.vmap(face_sat_contact)(side(ii), side(jj))
+            d, n, p = map_filled(lambda e: jax.vmap(face_sat_contact)(side(pad_row(i)[e]), side(pad_row(j)[e])),
+                                 sel, count, PAIR_CHUNK)
             depth = depth.at[sel].set(d, mode="drop")
             normal = normal.at[sel].set(n, mode="drop")
             point = point.at[sel].set(p, mode="drop")
+            if separation:
+                gap = gap.at[sel].max(jnp.maximum(-d, 0), mode="drop")
+    if separation:
+        return depth, normal, point, overflow, gap
     return depth, normal, point, overflow
 
 
-def pair_contacts(cfg, params, state, geo, i, j, valid=None):
+def pair_contacts(cfg, params, state, geo, i, j, valid=None, *, separation: bool = False):
     """(depth, normal, point, overflow): (E,), (E, 3), (E, 3) of E pairs, particle ``i`` (A)
     with ``j`` (B), and int32 error bits (a size class's list was exceeded: only with
-    ``cfg.bucketed_pairs``, see :func:`bucketed_face_sat`).
+    ``cfg.bucketed_pairs``, see :func:`bucketed_face_sat`); with ``separation`` a fifth,
+    ``gap`` (E,) [m]: the separation the size classes' tests proved (0 where none did, and
+    for every pair outside them: spheres, one padded table).
 
     ``i``, ``j`` index the particle arrays padded with one dummy row (the sentinel C);
     ``valid`` (E,) bool: the pairs that need a contact (others may get any depth <= 0).
@@ -200,12 +241,17 @@ def pair_contacts(cfg, params, state, geo, i, j, valid=None):
     xi, xj = take(state.position, i), take(state.position, j)
     ri, rj = take(geo.radius, i), take(geo.radius, j)
     if not cfg.has_polyhedra:
-        return (*jax.vmap(nph.sphere_sphere)(xi, ri, xj, rj), no_overflow)
+        out = (*jax.vmap(nph.sphere_sphere)(xi, ri, xj, rj), no_overflow)
+        return (*out, jnp.zeros(i.shape, xi.dtype)) if separation else out
     si, sj = take(geo.is_sphere, i), take(geo.is_sphere, j)
     overflow = no_overflow
     if cfg.bucketed_pairs:
         evaluate = ~si & ~sj if valid is None else valid & ~si & ~sj
-        depth, normal, point, overflow = bucketed_face_sat(cfg, params, state, geo, i, j, evaluate)
+        out = bucketed_face_sat(cfg, params, state, geo, i, j, evaluate, separation=separation)
+        depth, normal, point, overflow = out[:4]
+        gap = out[4] if separation else None
+    else:
+        gap = jnp.zeros(i.shape, state.position.dtype)
     if not cfg.bucketed_pairs or cfg.has_spheres:
         feats = {k: v[state.shape_id] for k, v in params.shapes.features.items()}
         world = jax.vmap(nph.transform_features)(feats, geo.rotation, state.position)
@@ -234,4 +280,5 @@ def pair_contacts(cfg, params, state, geo, i, j, valid=None):
         depth = pick(d_ss, d_sp, d_ps, depth)
         normal = pick(n_ss, n_sp, -n_ps, normal)
         point = pick(p_ss, p_sp, p_ps, point)
-    return depth, normal, point, overflow
+        gap = None if gap is None else jnp.where(si | sj, 0, gap)
+    return (depth, normal, point, overflow, gap) if separation else (depth, normal, point, overflow)

@@ -2,6 +2,21 @@
 
 The force on B (the partner j) is +F, on A (the row i) −F, both with their lever-arm
 torques, so linear and angular momentum are conserved pair by pair.
+
+Separation cache (``PairState.gap``, polyhedron pairs tested by size class): when a pair's
+tests prove the two bodies apart by a gap g (along the centre line, a facing face or the
+face SAT's best axis: a separating axis with every point of A below and every point of B
+above, so their distance is at least g), the gap is kept, and every step it shrinks by the
+most the two bodies' points can have moved towards each other in the last drift,
+|v_B - v_A| Δt + √3 (|ω_A| R_A + |ω_B| R_B) Δt (R: bounding radius; the rotation is five
+turns about body axes by ω_a Δt/2 ... ω_a Δt, so a point moves at most Σ|ω_a| R Δt ≤ √3 |ω| R Δt)
+plus the rounding of the drift.  While it is positive the pair cannot touch and is not
+tested: in a breaking charge ~12 % of the pairs whose bounding spheres overlap need a test
+in a step instead of all of them (benchmark (e), docs/benchmarks.md).  A slot whose key
+changed (a fragment or a fed particle took it) forgets its gaps.  A pair whose gap is
+skipped is truly separated, so the result can differ from the uncached step only where the
+face SAT would report a contact between bodies that do not touch (an edge-edge
+separation, which the face normals cannot see).
 """
 from __future__ import annotations
 
@@ -11,6 +26,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxbreak.broadphase.contact_lists import PairState, pair_entries
+from jaxbreak.core import quaternion as quat
 from jaxbreak.core.compaction import pad_row
 from jaxbreak.core.errors import ErrorCode
 from jaxbreak.physics.pair_geometry import pair_contacts
@@ -19,7 +35,30 @@ from jaxbreak.step.contacts import pair_contacts_of
 from jaxbreak.step.forces import Forces
 from jaxbreak.step.walls import sphere_contact_point
 
-__all__ = ["pair_stage"]
+__all__ = ["pair_stage", "remaining_separation"]
+
+_SQRT3 = 3 ** 0.5
+
+
+def remaining_separation(pairs: PairState, state, geo, i, j, flat, dt):
+    """(E,) [m]: the cached gap of entries ``flat`` (pairs ``i``, ``j``, (E,) each) less the
+    most the two bodies' points can have moved towards each other in the last drift (see the
+    module docstring); positive: the pair cannot touch.  Slots whose key changed since the
+    gaps were stored (a new particle) count as unknown (0)."""
+    take = lambda x, k: pad_row(x)[k]
+    gap = pad_row(pairs.gap.reshape(-1))[flat]
+    new = jnp.any(state.key != pairs.seen_key, axis=1)
+    gap = jnp.where(take(new, i) | take(new, j), 0, gap)
+    norm = lambda x: jnp.sqrt(quat.dot3(x, x))
+    r_i, r_j = take(geo.radius, i), take(geo.radius, j)
+    x_i, x_j = take(state.position, i), take(state.position, j)
+    spin = norm(take(state.angular_velocity, i)) * r_i + norm(take(state.angular_velocity, j)) * r_j
+    # the drift's rounding (x + v dt in the state's precision) and 5 % on the turn for the
+    # change of the body-frame components of ω within the step (O(|ω| Δt) < 1e-2)
+    eps = jnp.finfo(gap.dtype).eps
+    moved = (norm(take(state.velocity, j) - take(state.velocity, i)) + 1.05 * _SQRT3 * spin) * dt + \
+        4 * eps * (norm(x_i) + norm(x_j) + r_i + r_j)
+    return gap - moved
 
 
 def pair_stage(cfg, params, state, geo, pairs: PairState, forces: Forces, select=None):
@@ -41,8 +80,16 @@ def pair_stage(cfg, params, state, geo, pairs: PairState, forces: Forces, select
         slots, max_active = flat, jnp.maximum(max_active, count)
     alive = pad_row(state.alive)
     valid = (j < C) & alive[i] & alive[j]
+    cache = pairs.gap is not None and cfg.bucketed_pairs
+    evaluate = valid
+    if cache:
+        with jax.named_scope("separation_cache"):
+            remaining = remaining_separation(pairs, state, geo, i, j, flat, cfg.dt)
+            apart = remaining > 0
+            evaluate = valid & ~apart
     with jax.named_scope("geometry"):
-        depth, normal, point, class_overflow = pair_contacts(cfg, params, state, geo, i, j, valid)
+        found = pair_contacts(cfg, params, state, geo, i, j, evaluate, separation=cache)
+        depth, normal, point, class_overflow = found[:4]
     # a sphere B's contact point at R_B - share·δ (materials.overlap_share: mid-overlap for
     # equal materials), as against a wall: the same lever arm on a huge sphere as on a plane
     mat_i, mat_j = pad_row(state.material_id)[i], pad_row(state.material_id)[j]
@@ -67,6 +114,13 @@ def pair_stage(cfg, params, state, geo, pairs: PairState, forces: Forces, select
     # candidates not evaluated cannot touch: their springs are dropped (zero)
     spring = jnp.zeros((C * K, 3), r.spring.dtype).at[flat].set(r.spring, mode="drop").reshape(C, K, 3)
     pairs = dataclasses.replace(pairs, nbrs=nbrs, spring=spring, active_slots=slots, max_active=max_active)
+    if cache:   # pairs tested now keep what they proved (less a rounding margin), the others shrink
+        eps = jnp.finfo(depth.dtype).eps
+        margin = 16 * eps * (jnp.sqrt(quat.dot3(take(state.position, i), take(state.position, i))) +
+                             jnp.sqrt(quat.dot3(take(state.position, j), take(state.position, j))) + r_i + r_j)
+        kept = jnp.where(apart, remaining, jnp.maximum(found[4] - margin, 0)).astype(pairs.gap.dtype)
+        gap = jnp.zeros((C * K,), kept.dtype).at[flat].set(kept, mode="drop").reshape(C, K)
+        pairs = dataclasses.replace(pairs, gap=gap, seen_key=state.key)
     forces = forces.add(*out)
     if select is not None:
         seen, bits = pair_contacts_of(select, i, j, r, C)
