@@ -27,7 +27,7 @@ import jax.numpy as jnp
 
 from jaxbreak.broadphase.contact_lists import PairState, pair_entries
 from jaxbreak.core import quaternion as quat
-from jaxbreak.core.compaction import pad_row
+from jaxbreak.core.compaction import compact_mask, pad_row
 from jaxbreak.core.errors import ErrorCode
 from jaxbreak.physics.pair_geometry import pair_contacts
 from jaxbreak.physics.response import Body, accumulate, respond
@@ -90,39 +90,61 @@ def pair_stage(cfg, params, state, geo, pairs: PairState, forces: Forces, select
     with jax.named_scope("geometry"):
         found = pair_contacts(cfg, params, state, geo, i, j, evaluate, separation=cache)
         depth, normal, point, class_overflow = found[:4]
-    # a sphere B's contact point at R_B - share·δ (materials.overlap_share: mid-overlap for
-    # equal materials), as against a wall: the same lever arm on a huge sphere as on a plane
-    mat_i, mat_j = pad_row(state.material_id)[i], pad_row(state.material_id)[j]
-    point = sphere_contact_point(point, pad_row(state.position)[j], pad_row(geo.radius)[j],
-                                 pad_row(geo.is_sphere)[j] & pad_row(geo.is_sphere)[i], depth, normal,
-                                 params.pairs.overlap_share[mat_i, mat_j])
     depth = jnp.where(valid, depth, -1)
     if cfg.bucketed_pairs:   # a size class's list exceeded (its bits): the runner grows it, re-runs
         state = state.replace(errors=state.errors | class_overflow)
     take = lambda x, k: pad_row(x)[k]
-    m_i, m_j = take(state.mass, i), take(state.mass, j)
-    r_i, r_j = take(geo.radius, i), take(geo.radius, j)
-    body = lambda k: Body(take(state.position, k), take(state.velocity, k), take(state.angular_velocity, k))
-    s_in = pad_row(spring.reshape(C * K, 3))[flat]
+    E = i.shape[0]
+    springs_in = pad_row(spring.reshape(C * K, 3))
+
+    def contacts(e):
+        """Responses of the entries ``e`` (indices into the E entries; E: none), their sums per
+        particle (force, torque, CF, contacts) and the springs they hold."""
+        ok = e < E
+        k = jnp.minimum(e, E - 1)
+        ii, jj = jnp.where(ok, i[k], C), jnp.where(ok, j[k], C)
+        dep, nrm = jnp.where(ok, depth[k], -1), normal[k]
+        fl = jnp.where(ok, flat[k], C * K)
+        mat_i, mat_j = take(state.material_id, ii), take(state.material_id, jj)
+        # a sphere B's contact point at R_B - share·δ (materials.overlap_share: mid-overlap for
+        # equal materials), as against a wall: the same lever arm on a huge sphere as on a plane
+        pt = sphere_contact_point(point[k], take(state.position, jj), take(geo.radius, jj),
+                                  take(geo.is_sphere, jj) & take(geo.is_sphere, ii), dep, nrm,
+                                  params.pairs.overlap_share[mat_i, mat_j])
+        m_i, m_j = take(state.mass, ii), take(state.mass, jj)
+        r_i, r_j = take(geo.radius, ii), take(geo.radius, jj)
+        body = lambda q: Body(take(state.position, q), take(state.velocity, q), take(state.angular_velocity, q))
+        r = respond(cfg.law, params.pairs, mat_i, mat_j, dep, nrm, pt, body(ii), body(jj), m_i * m_j / (m_i + m_j),
+                    r_i * r_j / (r_i + r_j), springs_in[fl], cfg.dt)
+        # one scatter for both partners: B (j) gets +F, A (i) gets -F, each with its lever arm
+        sums = accumulate(jnp.concatenate([jj, ii]), jnp.concatenate([r.force, -r.force]),
+                          jnp.concatenate([r.torque_b, r.torque_a]), jnp.concatenate([r.normal_force, r.normal_force]),
+                          jnp.concatenate([r.touching, r.touching]), C)
+        # entries not responded here do not touch: their springs are dropped (zero)
+        held = jnp.zeros((C * K, 3), r.spring.dtype).at[fl].set(r.spring, mode="drop").reshape(C, K, 3)
+        return sums, held, (ii, jj, r)
+
     with jax.named_scope("respond"):
-        r = respond(cfg.law, params.pairs, take(state.material_id, i), take(state.material_id, j), depth, normal, point,
-                    body(i), body(j), m_i * m_j / (m_i + m_j), r_i * r_j / (r_i + r_j), s_in, cfg.dt)
-    # one scatter for both partners: B (j) gets +F, A (i) gets -F, each with its lever arm
-    out = accumulate(jnp.concatenate([j, i]), jnp.concatenate([r.force, -r.force]),
-                     jnp.concatenate([r.torque_b, r.torque_a]), jnp.concatenate([r.normal_force, r.normal_force]),
-                     jnp.concatenate([r.touching, r.touching]), C)
-    # candidates not evaluated cannot touch: their springs are dropped (zero)
-    spring = jnp.zeros((C * K, 3), r.spring.dtype).at[flat].set(r.spring, mode="drop").reshape(C, K, 3)
+        # only touching entries carry a force: respond on those (a few per cent of the
+        # candidates in a breaking charge), on a list of E/8; a step with more takes all E
+        short = max(E // 8, 64)
+        if select is None and short < E:
+            touch, n_touch = compact_mask((depth > 0)[:, None], short)
+            out, spring = jax.lax.cond(n_touch <= short, lambda: contacts(touch)[:2],
+                                       lambda: contacts(jnp.arange(E, dtype=jnp.int32))[:2])
+        else:
+            out, spring, (i_r, j_r, r) = contacts(jnp.arange(E, dtype=jnp.int32))
     pairs = dataclasses.replace(pairs, nbrs=nbrs, spring=spring, active_slots=slots, max_active=max_active)
     if cache:   # pairs tested now keep what they proved (less a rounding margin), the others shrink
         eps = jnp.finfo(depth.dtype).eps
-        margin = 16 * eps * (jnp.sqrt(quat.dot3(take(state.position, i), take(state.position, i))) +
-                             jnp.sqrt(quat.dot3(take(state.position, j), take(state.position, j))) + r_i + r_j)
+        norm = lambda x: jnp.sqrt(quat.dot3(x, x))
+        margin = 16 * eps * (norm(take(state.position, i)) + norm(take(state.position, j)) +
+                             take(geo.radius, i) + take(geo.radius, j))
         kept = jnp.where(apart, remaining, jnp.maximum(found[4] - margin, 0)).astype(pairs.gap.dtype)
         gap = jnp.zeros((C * K,), kept.dtype).at[flat].set(kept, mode="drop").reshape(C, K)
         pairs = dataclasses.replace(pairs, gap=gap, seen_key=state.key)
     forces = forces.add(*out)
     if select is not None:
-        seen, bits = pair_contacts_of(select, i, j, r, C)
+        seen, bits = pair_contacts_of(select, i_r, j_r, r, C)
         forces, state = forces.with_contacts("pair", seen), state.replace(errors=state.errors | bits)
     return forces, state, pairs

@@ -138,3 +138,27 @@ def test_bad_capacity_options_name_the_parameter(option, value):
     if option == "wall_capacity":
         with pytest.raises(ValueError, match=option):
             simulate(walls_only, st, 1, **{option: value})
+
+
+def test_map_filled_evaluates_only_the_chunks_that_hold_entries():
+    """The result equals ``fn`` on every chunk that holds one of the first ``count`` entries,
+    and the last entry's output (a list's padding) everywhere past them: the chunks past the
+    count are not evaluated (counts 0, within the first chunk, across chunks, full, beyond)."""
+    from jaxbreak.core.compaction import map_filled
+
+    M, chunk = 37, 8
+    calls = []
+
+    def fn(e):
+        calls.append(e.shape)
+        return {"twice": 2 * e, "sq": (e * e).astype(jnp.float32)}
+
+    run = jax.jit(lambda e, n: map_filled(fn, e, n, chunk))
+    entries = np.arange(M, dtype=np.int32) * 3
+    for n in (0, 5, 17, 37, 50):
+        got = run(jnp.asarray(entries), jnp.asarray(n, jnp.int32))
+        done = min(M, -(-min(n, M) // chunk) * chunk)
+        expected = np.where(np.arange(M) < done, entries, entries[-1])
+        np.testing.assert_array_equal(np.asarray(got["twice"]), 2 * expected)
+        np.testing.assert_array_equal(np.asarray(got["sq"]), (expected * expected).astype(np.float32))
+    assert sorted(set(calls)) == [(1,), (chunk,)]        # traced on chunks, never on all M
