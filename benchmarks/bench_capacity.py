@@ -94,20 +94,14 @@ def part_d(n=40, steps=2000):
     import jax
 
     from jaxbreak.broadphase.contact_lists import allocate_pairs, broad_phase
-    from jaxbreak.core.quaternion import random_np
-    from jaxbreak.scenes.shatter import ShatterOptions, _charge, shatter_scene
+    from jaxbreak.scenes.shatter import ShatterOptions, charge_state, shatter_scene
     from jaxbreak.step.forces import Forces, particle_geometry
     from jaxbreak.step.pairs import pair_stage
     from jaxbreak.step.walls import wall_stage
-    from jaxbreak.world.state import capacity_bucket
 
     opts = ShatterOptions(n_particles=n)
     scene, _ = shatter_scene(opts)
-    rng = np.random.default_rng(0)
-    pos = _charge(opts, rng)
-    v = math.sqrt(2 * 9.81 * opts.height)
-    state = scene.make_state(capacity=len(pos), position=pos, velocity=[0, 0, -v], orientation=random_np(rng, len(pos)))
-    initial = capacity_bucket(math.ceil(1.25 * n * scene.breakage.expected_fragments(9.81 * opts.height)))
+    state, initial = charge_state(opts, scene)
     res = simulate(scene, state, steps, chunk_steps=200, initial_capacity=initial)
     st, pairs, cfg, params = res.state, res.pairs, res.config, scene.params()
     padded = dataclasses.replace(cfg, pair_buckets=None, pair_capacity=None)
@@ -290,7 +284,10 @@ def main():
     if e is not None:
         step_s = e["stages_ms"]["whole step (run_steps, 20 steps)"] / 1e3
         lines += [f"At (e)'s cost per step the default shatter run (29 563 steps) would take about "
-                  f"{29563 * step_s / 60:.0f} minutes, and more as fragments multiply: the pairs whose bounding "
+                  f"{29563 * step_s / 60:.0f} minutes"
+                  + (" (with the code of the run that measured (e), kept above; row (c) times the command "
+                     "with the code of its own run)" if "e" in kept else "")
+                  + ", and more as fragments multiply: the pairs whose bounding "
                   "spheres overlap (of which a few per cent touch) and the neighbour-list rebuilds after breakage "
                   "events are what costs (docs/status.md, Known limits, says what would close it).", ""]
     if c:

@@ -19,19 +19,15 @@ import collections
 import glob
 import gzip
 import json
-import math
 import re
 import tempfile
 import time
 
 import jax
-import numpy as np
 
-from jaxbreak.core.quaternion import random_np
 from jaxbreak.observables import default_record
 from jaxbreak.runner import _compiled_chunk, simulate
-from jaxbreak.scenes.shatter import ShatterOptions, _charge, shatter_scene
-from jaxbreak.world.state import capacity_bucket
+from jaxbreak.scenes.shatter import ShatterOptions, charge_state, shatter_scene
 
 #: the named scopes of the step and of the pair stage (jaxbreak.step, jaxbreak.step.pairs)
 STAGES = ("geometry", "broad_phase", "walls", "pairs", "integrate", "breakage", "feed", "checks")
@@ -63,12 +59,7 @@ def main():
     args = ap.parse_args()
     opts = ShatterOptions(n_particles=args.particles)
     scene, _ = shatter_scene(opts)
-    rng = np.random.default_rng(0)
-    pos = _charge(opts, rng)
-    v = math.sqrt(2 * 9.81 * opts.height)
-    state = scene.make_state(capacity=len(pos), position=pos, velocity=[0, 0, -v],
-                             orientation=random_np(rng, len(pos)))
-    initial = capacity_bucket(math.ceil(1.25 * len(pos) * scene.breakage.expected_fragments(9.81 * opts.height)))
+    state, initial = charge_state(opts, scene)
     res = simulate(scene, state, args.steps, chunk_steps=250, initial_capacity=initial)
     st, pairs, cfg, params = res.state, res.pairs, res.config, scene.params()
     n = args.profile_steps

@@ -410,7 +410,15 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
                 grew = True
         if pairs is not None and bool(overflowed(new_pairs)):
             # a larger neighbour list (from the chunk's start, sized for its end as well)
-            pairs = reallocate_pairs(scene, params, state, new_pairs, start=pairs, end_state=new_state)
+            pairs, end_list = reallocate_pairs(scene, params, state, new_pairs, start=pairs, end_state=new_state,
+                                               with_end_list=True)
+            if end_list is not None and cfg.pair_capacity is not None:
+                # the truncated list hid what the pair classes need too: measured on the
+                # complete list at the chunk's end, so that one re-run is enough
+                est = pair_capacities_for(cfg, params, new_state, end_list, multiplier=1.5)
+                at_least = lambda old, e: None if old is None else tuple(max(a, b) for a, b in zip(old, e))
+                cfg = dataclasses.replace(cfg, pair_capacity=at_least(cfg.pair_capacity, est[0]),
+                                          sat_capacity=at_least(cfg.sat_capacity, est[1]))
             grew = True
         if grew:
             _check_footprint(fail, state, pairs, "growing the contact lists", cfg)

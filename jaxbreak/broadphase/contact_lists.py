@@ -144,7 +144,7 @@ def _build_wall_list(params, pstate: PairState, position, radius, alive) -> Pair
 
 
 def reallocate_pairs(scene, params, state, old: PairState, start: PairState | None = None,
-                     end_state=None) -> PairState:
+                     end_state=None, *, with_end_list: bool = False):
     """After an overflow: twice the capacity that overflowed (neighbour list and cells, the
     active-pair list or the wall list), the others kept at least as large as in ``old``.
 
@@ -152,7 +152,10 @@ def reallocate_pairs(scene, params, state, old: PairState, start: PairState | No
     the list is built on ``state`` and ``start``'s springs (the contact history) are moved
     into it.  ``end_state``: the state at the overflowed chunk's end; the neighbour-list
     sizes measured there are used too, so a list that keeps growing (a charge breaking into
-    fragments) is re-allocated once, not doubled chunk after chunk (each size a compile)."""
+    fragments) is re-allocated once, not doubled chunk after chunk (each size a compile);
+    so are the active-pair and wall lists (a truncated list hid how many they need).
+    ``with_end_list``: return ``(pairs, end_list)``, ``end_list`` the complete list built on
+    ``end_state`` (None if not built), for sizing what depends on it (the pair classes)."""
     cfg = old.nbrs.config
     err = int(old.nbrs.error)
     grow_list = bool(err & (nb.OVERFLOW_BITS & ~(ErrorCode.CONTACT_OVERFLOW | ErrorCode.WALL_LIST_OVERFLOW)))
@@ -169,20 +172,27 @@ def reallocate_pairs(scene, params, state, old: PairState, start: PairState | No
         m = slots.shape[0]
         return max(2 * m if err & bit else m, int(seen))
 
+    ahead = None
+    active = grown(old.active_slots, old.max_active, ErrorCode.CONTACT_OVERFLOW)
+    wall = grown(old.wall_slots, old.max_wall, ErrorCode.WALL_LIST_OVERFLOW)
     if grow_list and end_state is not None:
         # the sizes the end state needs (x the allocation's multiplier): a better guess than 2x
-        ahead = allocate_pairs(scene, params, end_state, max_neighbors=None, active_capacity=None, wall_capacity=None)
+        ahead = allocate_pairs(scene, params, end_state, max_neighbors=None,
+                               active_capacity="auto" if active is not None else None,
+                               wall_capacity="auto" if wall is not None else None, separation_cache=False)
         k = max(k, ahead.nbrs.config.max_neighbors)
         if cells is not None and ahead.nbrs.config.method == "cell":
             cells = max(cells, ahead.nbrs.config.cell_capacity)
-    new = allocate_pairs(scene, params, state, max_neighbors=k, cell_capacity=cells,
-                         active_capacity=grown(old.active_slots, old.max_active, ErrorCode.CONTACT_OVERFLOW),
-                         wall_capacity=grown(old.wall_slots, old.max_wall, ErrorCode.WALL_LIST_OVERFLOW),
-                         separation_cache=old.gap is not None)
+        if active is not None:
+            active = max(active, ahead.active_slots.shape[0])
+        if wall is not None:
+            wall = max(wall, ahead.wall_slots.shape[0])
+    new = allocate_pairs(scene, params, state, max_neighbors=k, cell_capacity=cells, active_capacity=active,
+                         wall_capacity=wall, separation_cache=old.gap is not None)
     if start is not None:
         spring, gap = move_history(start, new.nbrs.idx)
         new = dataclasses.replace(new, spring=spring, gap=gap, seen_key=start.seen_key)
-    return new
+    return (new, ahead) if with_end_list else new
 
 
 def overflowed(pstate: PairState):

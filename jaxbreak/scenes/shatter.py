@@ -29,7 +29,7 @@ from jaxbreak.scenes.accuracy import preset_summary
 from jaxbreak.world.walls import plane
 from jaxbreak.scenes.impact25 import DEFAULT_CLASSES, auto_dt, frame_options, sinter_breakage
 
-__all__ = ["ShatterOptions", "shatter_scene", "run_shatter"]
+__all__ = ["ShatterOptions", "shatter_scene", "charge_state", "run_shatter"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,6 +123,29 @@ def _charge(opts: ShatterOptions, rng):
     return pos
 
 
+def charge_state(opts: ShatterOptions, scene):
+    """``(state, initial_capacity)``: the charge at the impact (:func:`_charge` positions,
+    v = √(2 g H) downwards, random orientations, all from ``opts.seed``) in exactly as many
+    slots as particles, and the first slot window for the runner (None without breakage):
+    the expected particles after every charge particle broke once at the drop's specific
+    energy g H (Fig. 3), x 1.25; the runner grows it if breakage needs more."""
+    from jaxbreak.core.quaternion import random_np
+
+    rng = np.random.default_rng(opts.seed)
+    pos = _charge(opts, rng)
+    n = len(pos)
+    initial = None
+    if opts.breakage:
+        expected = scene.breakage.expected_fragments(9.81 * opts.height)
+        initial = capacity_bucket(math.ceil(1.25 * n * expected))
+        from jaxbreak.core.validation import check_memory
+
+        check_memory(f"{n} particles x {expected:.3g} expected fragments", initial)
+    state = scene.make_state(capacity=n, position=pos, velocity=[0, 0, -math.sqrt(2 * 9.81 * opts.height)],
+                             orientation=random_np(rng, n), seed=opts.seed)
+    return state, initial
+
+
 def run_shatter(opts: ShatterOptions, *, output: str | None = None, png: str | None = None, progress=None,
                 vtk: str | None = None, checkpoint: str | None = None, checkpoint_every: float = 600.0,
                 restart: str | None = None) -> dict:
@@ -130,8 +153,6 @@ def run_shatter(opts: ShatterOptions, *, output: str | None = None, png: str | N
     for a ParaView time series (:func:`jaxbreak.io.vtk.write_vtk`, a frame per chunk);
     ``checkpoint`` / ``checkpoint_every`` / ``restart``: see :func:`jaxbreak.runner.simulate`
     (a restart takes the same options as the run that wrote the checkpoint)."""
-    from jaxbreak.core.quaternion import random_np
-
     check_outputs({"output": output, "png": png, "checkpoint": checkpoint})   # before any work
     from jaxbreak.io.checkpoint import check_restart
 
@@ -139,22 +160,9 @@ def run_shatter(opts: ShatterOptions, *, output: str | None = None, png: str | N
     t0 = time.perf_counter()
     scene, extra = shatter_scene(opts)
     patterns_s = time.perf_counter() - t0
-    rng = np.random.default_rng(opts.seed)
-    pos = _charge(opts, rng)
-    n = len(pos)
+    state, initial = charge_state(opts, scene)
+    n = state.capacity
     v_impact = math.sqrt(2 * 9.81 * opts.height)
-    initial = None
-    if opts.breakage:
-        # first slot window: the expected particles after every charge particle broke once at
-        # the drop's specific energy g h (Fig. 3); the runner grows it if breakage needs more
-        expected = scene.breakage.expected_fragments(9.81 * opts.height)
-        initial = capacity_bucket(math.ceil(1.25 * n * expected))
-        from jaxbreak.core.validation import check_memory
-
-        check_memory(f"{n} particles x {expected:.3g} expected fragments", initial)
-    capacity = n
-    state = scene.make_state(capacity=capacity, position=pos, velocity=[0, 0, -v_impact],
-                             orientation=random_np(rng, n), seed=opts.seed)
     n_steps = int(math.ceil(opts.duration / scene.dt))
     summary = {"scene": "shatter", **preset_summary("shatter", opts.accuracy),
                "dt_scale": opts.dt_scale, "exact_polyhedra": opts.exact_polyhedra, "n_particles": n, "drop_height_m": opts.height,
@@ -171,7 +179,8 @@ def run_shatter(opts: ShatterOptions, *, output: str | None = None, png: str | N
                    restart=restart, **kw)
     summary.update(capacity=res.state.capacity, initial_capacity=initial, capacity_reallocations=res.reallocations,
                    patterns_s=patterns_s, compile_s=res.timings["compile_s"], run_s=res.timings["run_s"],
-                   compiles=res.timings["compiles"])
+                   compiles=res.timings["compiles"],
+                   neighbour_list_builds=None if res.pairs is None else int(res.pairs.nbrs.build_count))
     final = res.state
     alive = np.asarray(final.alive)
     mass = np.asarray(final.mass, np.float64)[alive]

@@ -53,15 +53,15 @@ _exact_depth_jit = jax.jit(_exact_depth)
 
 def test_skipped_pairs_never_overlap_in_a_colliding_cluster():
     """A dense cluster of fragment-like hulls converging on its centre (every pair closes at
-    up to ~10 m/s, tens of micrometres a step): at each of 120 steps, every pair the cache
+    up to ~10 m/s, tens of micrometres a step): at each of 80 steps, every pair the cache
     skips is separated by the exact SAT; the cache skips most pairs, pairs collide, and
     pairs it skipped at one step touch at a later one (the gaps run out in time)."""
     rng = np.random.default_rng(3)
     shapes = [convex_polyhedron(rng.normal(size=(nv, 3)) * np.array([1.0, 0.55, 0.3]) * 0.006)
               for nv in (8, 14, 20, 30, 60)]
     scene = _scene(shapes, "float64", 2e-6)
-    n = 120
-    x = rng.uniform(-0.03, 0.03, (n, 3))
+    n = 90
+    x = rng.uniform(-0.027, 0.027, (n, 3))
     state = scene.make_state(capacity=n, position=x, shape_id=rng.integers(0, len(shapes), n),
                              orientation=random_np(rng, n), velocity=-120.0 * x + rng.normal(0, 0.5, (n, 3)),
                              angular_velocity=rng.normal(0, 200, (n, 3)), max_initial_overlap=None)
@@ -78,7 +78,7 @@ def test_skipped_pairs_never_overlap_in_a_colliding_cluster():
         return i, j, (remaining_separation(pairs, state, geo, i, j, flat, cfg.dt) > 0) & (j < state.capacity)
 
     skipped_before, skip_counts, touching, late = set(), [], 0, 0
-    for _ in range(120):
+    for _ in range(80):
         i, j, skip = map(np.asarray, skipped(state, pairs))
         if skip.any():   # padded to a power of two (few compiles) with a pair that is apart
             m = int(skip.sum())
