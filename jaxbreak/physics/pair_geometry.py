@@ -250,8 +250,8 @@ def pair_contacts(cfg, params, state, geo, i, j, valid=None, *, separation: bool
         out = bucketed_face_sat(cfg, params, state, geo, i, j, evaluate, separation=separation)
         depth, normal, point, overflow = out[:4]
         gap = out[4] if separation else None
-    else:
-        gap = jnp.zeros(i.shape, state.position.dtype)
+    else:   # the one padded table proves nothing the cache keeps
+        gap = jnp.zeros(i.shape, state.position.dtype) if separation else None
     if not cfg.bucketed_pairs or cfg.has_spheres:
         feats = {k: v[state.shape_id] for k, v in params.shapes.features.items()}
         world = jax.vmap(nph.transform_features)(feats, geo.rotation, state.position)

@@ -35,29 +35,41 @@ from jaxbreak.step.contacts import pair_contacts_of
 from jaxbreak.step.forces import Forces
 from jaxbreak.step.walls import sphere_contact_point
 
-__all__ = ["pair_stage", "remaining_separation"]
+__all__ = ["pair_stage", "remaining_separation", "rounding_scale"]
 
 _SQRT3 = 3 ** 0.5
 
 
-def remaining_separation(pairs: PairState, state, geo, i, j, flat, dt):
+def _norm(x):
+    return jnp.sqrt(quat.dot3(x, x))
+
+
+def rounding_scale(state, geo, i, j):
+    """(E,) [m]: |x_A| + |x_B| + R_A + R_B of pairs ``i``, ``j``, the size the rounding of
+    their positions and gaps in the state's precision scales with."""
+    take = lambda x, k: pad_row(x)[k]
+    return (_norm(take(state.position, i)) + _norm(take(state.position, j)) +
+            take(geo.radius, i) + take(geo.radius, j))
+
+
+def remaining_separation(pairs: PairState, state, geo, i, j, flat, dt, scale=None):
     """(E,) [m]: the cached gap of entries ``flat`` (pairs ``i``, ``j``, (E,) each) less the
     most the two bodies' points can have moved towards each other in the last drift (see the
     module docstring); positive: the pair cannot touch.  Slots whose key changed since the
-    gaps were stored (a new particle) count as unknown (0)."""
+    gaps were stored (a new particle) count as unknown (0).  ``scale``: the pairs'
+    :func:`rounding_scale`, if the caller has it."""
     take = lambda x, k: pad_row(x)[k]
     gap = pad_row(pairs.gap.reshape(-1))[flat]
     new = jnp.any(state.key != pairs.seen_key, axis=1)
     gap = jnp.where(take(new, i) | take(new, j), 0, gap)
-    norm = lambda x: jnp.sqrt(quat.dot3(x, x))
-    r_i, r_j = take(geo.radius, i), take(geo.radius, j)
-    x_i, x_j = take(state.position, i), take(state.position, j)
-    spin = norm(take(state.angular_velocity, i)) * r_i + norm(take(state.angular_velocity, j)) * r_j
+    if scale is None:
+        scale = rounding_scale(state, geo, i, j)
+    spin = _norm(take(state.angular_velocity, i)) * take(geo.radius, i) + \
+        _norm(take(state.angular_velocity, j)) * take(geo.radius, j)
     # the drift's rounding (x + v dt in the state's precision) and 5 % on the turn for the
     # change of the body-frame components of ω within the step (O(|ω| Δt) < 1e-2)
     eps = jnp.finfo(gap.dtype).eps
-    moved = (norm(take(state.velocity, j) - take(state.velocity, i)) + 1.05 * _SQRT3 * spin) * dt + \
-        4 * eps * (norm(x_i) + norm(x_j) + r_i + r_j)
+    moved = (_norm(take(state.velocity, j) - take(state.velocity, i)) + 1.05 * _SQRT3 * spin) * dt + 4 * eps * scale
     return gap - moved
 
 
@@ -84,7 +96,8 @@ def pair_stage(cfg, params, state, geo, pairs: PairState, forces: Forces, select
     evaluate = valid
     if cache:
         with jax.named_scope("separation_cache"):
-            remaining = remaining_separation(pairs, state, geo, i, j, flat, cfg.dt)
+            scale = rounding_scale(state, geo, i, j)   # also the margin of the gaps kept below
+            remaining = remaining_separation(pairs, state, geo, i, j, flat, cfg.dt, scale)
             apart = remaining > 0
             evaluate = valid & ~apart
     with jax.named_scope("geometry"):
@@ -136,10 +149,7 @@ def pair_stage(cfg, params, state, geo, pairs: PairState, forces: Forces, select
             out, spring, (i_r, j_r, r) = contacts(jnp.arange(E, dtype=jnp.int32))
     pairs = dataclasses.replace(pairs, nbrs=nbrs, spring=spring, active_slots=slots, max_active=max_active)
     if cache:   # pairs tested now keep what they proved (less a rounding margin), the others shrink
-        eps = jnp.finfo(depth.dtype).eps
-        norm = lambda x: jnp.sqrt(quat.dot3(x, x))
-        margin = 16 * eps * (norm(take(state.position, i)) + norm(take(state.position, j)) +
-                             take(geo.radius, i) + take(geo.radius, j))
+        margin = 16 * jnp.finfo(depth.dtype).eps * scale
         kept = jnp.where(apart, remaining, jnp.maximum(found[4] - margin, 0)).astype(pairs.gap.dtype)
         gap = jnp.zeros((C * K,), kept.dtype).at[flat].set(kept, mode="drop").reshape(C, K)
         pairs = dataclasses.replace(pairs, gap=gap, seen_key=state.key)
