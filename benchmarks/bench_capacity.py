@@ -121,9 +121,9 @@ def part_d(n=40, steps=2000):
     # from the unbroken charge)
     span = 2 * max(s.radius for s in scene.all_shapes) + pairs.nbrs.config.skin
     coarse = allocate_pairs(scene, params, st, cell_size=span / 2, active_capacity=pairs.active_slots.shape[0],
-                            wall_capacity=pairs.wall_slots.shape[0])
-    coarse = dataclasses.replace(coarse, spring=pairs.spring, partner=pairs.partner) \
-        if coarse.nbrs.idx.shape == pairs.nbrs.idx.shape else coarse
+                            wall_capacity=pairs.wall_slots.shape[0], candidate_capacity=pairs.candidates.shape[0])
+    # the same amount of history to move (the rebuild's cost depends on it, not on its values)
+    coarse = dataclasses.replace(coarse, spring=pairs.spring, gap=pairs.gap, active_slots=pairs.active_slots)
 
     stages = {
         "broad phase, no rebuild": timed(lambda p, s, pr: broad_phase(cfg, p, s, particle_geometry(cfg, p, s), pr).spring,

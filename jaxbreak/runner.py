@@ -201,6 +201,7 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
              throw: bool = True, output: str | None = None, summary: dict | None = None,
              params: SceneParams | None = None, max_neighbors: int | None = None,
              wall_capacity: int | str | None = "auto", active_capacity: int | str | None = "auto",
+             candidate_capacity: int | str | None = "auto",
              capacity: int | str | None = "auto", initial_capacity: int | None = None,
              max_capacity: int = MAX_CAPACITY, frame_every: int | None = None,
              devices: int | None = None, checkpoint: str | None = None, checkpoint_every: float = 600.0,
@@ -232,6 +233,8 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
       active_capacity: length of the compacted list of particle pairs whose bounding
         spheres overlap ("auto", None or an int; see
         :func:`jaxbreak.broadphase.contact_lists.allocate_pairs`).
+      candidate_capacity: length of the list of the neighbour list's real pairs, compacted
+        at each build ("auto", None or an int; same function).
       capacity: particle slots of a breakage scene.  "auto": the step runs on the live
         particles' slots plus a margin (``initial_capacity``, default the highest alive slot
         plus one pattern, in a power-of-two bucket); when breakage runs out of free slots
@@ -280,7 +283,7 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
     if scene.effects.particle_contact:
         # the wall list is rebuilt with the neighbour list (no per-step selection)
         pairs = allocate_pairs(scene, params, state, max_neighbors=max_neighbors, active_capacity=active_capacity,
-                               wall_capacity=wall_capacity)
+                               wall_capacity=wall_capacity, candidate_capacity=candidate_capacity)
         wall_capacity = None
     cfg = scene.step_config()   # the neighbour list's static sizes live in its own pytree
 

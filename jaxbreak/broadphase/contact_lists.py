@@ -5,9 +5,13 @@ gives the candidate pairs; :class:`PairState` carries it with the per-pair tange
 springs, the compacted list of candidates whose bounding spheres overlap (the only pairs
 the narrow phase evaluates) and the particle-plane entries within reach of a plane.
 
-The tangential spring of each pair is carried in ``PairState.spring`` (C, K, 3) next to the
-partner index it belongs to; when the list is rebuilt the springs are re-matched to the new
-rows by partner id, and a pair that is not in contact any more drops its spring.
+The list's real entries are compacted at each build into ``PairState.candidates`` (L,),
+their flat addresses ``i K + k`` in increasing order: the step's per-pair work runs over
+those L entries, not over the padded C x K table (a breaking charge fills ~11 % of it:
+8 192 slots of which 3 806 alive, rows of 0 to 62 pairs in a table 96 wide).  The pair
+history (tangential springs, separation cache) is carried per candidate, (L, 3) and (L,);
+when the list is rebuilt it is re-matched to the new rows by partner id (a pair sits in its
+owner's row in both lists), and a pair that is not in contact any more drops its spring.
 The list is rebuilt inside the step when a particle moved more than half the skin or the
 alive mask changed (fragments); its overflow bits are sticky and the runner re-allocates
 larger lists and re-runs the chunk.
@@ -32,7 +36,7 @@ from jaxbreak.physics.planes import plane_reach
 
 __all__ = ["PairState", "allocate_pairs", "reallocate_pairs", "overflowed", "broad_phase", "pair_entries",
            "wall_capacity_for", "pair_capacity_for", "pair_capacities_for", "resize_pairs", "move_springs",
-           "move_history"]
+           "move_history", "candidate_pairs"]
 
 
 @jax.tree_util.register_dataclass
@@ -41,16 +45,19 @@ class PairState:
     """Neighbour list plus per-pair contact history (lives in the scan carry)."""
 
     nbrs: nb.NeighborList
-    spring: jax.Array        # (C, K, 3) tangential spring of row i's k-th pair
-    partner: jax.Array       # (C, K) int32 partner the spring belongs to (C = none)
-    active_slots: jax.Array | None = None  # (M,) int32 flat entries evaluated at the last step;
-    #                                         M = active-pair capacity (static); None: all C K
+    candidates: jax.Array    # (L,) int32 flat entries i K + k of the list's real pairs, increasing,
+    #                          padded with C K; L = candidate capacity (static)
+    max_candidates: jax.Array  # int32 scalar: most candidates seen at a build (for sizing)
+    spring: jax.Array        # (L, 3) tangential spring of each candidate pair [m]
+    active_slots: jax.Array | None = None  # (M,) int32 candidates (positions in ``candidates``)
+    #                                         evaluated at the last step, increasing, padded
+    #                                         with L; M = active-pair capacity; None: all L
     max_active: jax.Array | None = None    # int32 scalar: most active pairs seen (for sizing)
     wall_slots: jax.Array | None = None    # (M_w,) int32 particle-plane entries (flat i P + p) within
     #                                         reach of a plane + skin/2 at the last build; None: per step
     max_wall: jax.Array | None = None      # int32 scalar: most such entries seen (for sizing)
-    gap: jax.Array | None = None           # (C, K) separation cache [m]: a proven lower bound of the
-    #                                         distance of row i's k-th pair, less the motion since
+    gap: jax.Array | None = None           # (L,) separation cache [m]: a proven lower bound of the
+    #                                         distance of each candidate pair, less the motion since
     #                                         (jaxbreak.step.pairs); 0 = unknown; None: no cache
     seen_key: jax.Array | None = None      # (C, 2) uint32: each slot's key when ``gap`` was last
     #                                         updated (a new particle in a slot has a new key)
@@ -73,7 +80,7 @@ def _skin(scene) -> float:
 
 def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=None,
                    capacity_multiplier: float = 1.5, active_capacity="auto", wall_capacity="auto",
-                   cell_size=None, separation_cache: bool | None = None) -> PairState:
+                   candidate_capacity="auto", cell_size=None, separation_cache: bool | None = None) -> PairState:
     """Host side: size and build the first neighbour list for ``state``.
 
     Args:
@@ -83,6 +90,12 @@ def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=No
         N/4 (N alive particles) and ``capacity_multiplier`` x the current count (at most C K); None: evaluate all
         C K candidates (no compaction).  Overflow sets ``CONTACT_OVERFLOW`` (the runner
         re-allocates and re-runs the chunk).
+      candidate_capacity: length L of the list's real pairs compacted at each build
+        (``PairState.candidates``: the step's per-pair work and the pair history run over
+        these L, not over the C x K table); "auto": the larger of N and
+        ``capacity_multiplier`` x the list's pairs now; None (and always without an active
+        capacity): C K.  Overflow sets ``CANDIDATE_OVERFLOW`` (the runner re-allocates and
+        re-runs the chunk).
       wall_capacity: length M_w of the particle-plane list rebuilt with the neighbour list
         (entries within reach of a plane + skin/2); "auto": the larger of N/8 and
         ``capacity_multiplier`` x the current count; None: the wall stage selects its
@@ -106,11 +119,18 @@ def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=No
                        max_neighbors=max_neighbors, cell_capacity=cell_capacity)
     C, K = nbrs.idx.shape
     count = lambda: int(jnp.sum(_bounding_overlap(nbrs.idx, state.position, jnp.asarray(radius), state.alive)))
+    n_real = int(jnp.sum(nbrs.idx < C))
     # floors follow the live particles, not the capacity: spare slots change nothing
     n_live = max(int(np.sum(np.asarray(state.alive))), 1)
     active_capacity = resolve_capacity(active_capacity, "active_capacity", lambda: max(
         math.ceil(n_live / 4), math.ceil(capacity_multiplier * count()), 1))
-    slots = None if active_capacity is None else jnp.full((min(active_capacity, C * K),), C * K, jnp.int32)
+    candidate_capacity = resolve_capacity(candidate_capacity, "candidate_capacity", lambda: max(
+        n_live, math.ceil(capacity_multiplier * n_real), 1))
+    L = C * K if candidate_capacity is None or active_capacity is None else min(candidate_capacity, C * K)
+    candidates, n_real = _candidate_list(nbrs.idx, L)
+    if int(n_real) > L:   # a capacity given too small: the step must not run on a cut list
+        nbrs = dataclasses.replace(nbrs, error=nbrs.error | jnp.int32(ErrorCode.CANDIDATE_OVERFLOW))
+    slots = None if active_capacity is None else jnp.full((min(active_capacity, L),), L, jnp.int32)
     P = len([w for w in scene.walls if w.kind == "plane"]) if scene.effects.walls else 0
     reach = lambda: int(jnp.sum(plane_reach(params.walls, state.position, radius, state.alive,
                                             0.5 * nbrs.config.skin)))
@@ -122,12 +142,20 @@ def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=No
         separation_cache = scene._pair_buckets()[0] is not None
     if separation_cache not in (True, False):
         raise ValueError(f"separation_cache must be True, False or None, got {separation_cache!r}")
-    pstate = PairState(nbrs=nbrs, spring=jnp.zeros((C, K, 3), state.dtype), partner=nbrs.idx,
+    pstate = PairState(nbrs=nbrs, candidates=candidates, max_candidates=n_real,
+                       spring=jnp.zeros((L, 3), state.dtype),
                        active_slots=slots, max_active=jnp.zeros((), jnp.int32),
                        wall_slots=wall_slots, max_wall=jnp.zeros((), jnp.int32),
-                       gap=jnp.zeros((C, K), state.dtype) if separation_cache else None,
+                       gap=jnp.zeros((L,), state.dtype) if separation_cache else None,
                        seen_key=jnp.asarray(state.key) if separation_cache else None)
     return _build_wall_list(params, pstate, state.position, jnp.asarray(radius), state.alive)
+
+
+def _candidate_list(idx, capacity: int):
+    """``(candidates (L,), count)``: the flat entries ``i K + k`` of the real pairs of a
+    list ``idx`` (C, K), increasing, padded with C K, and how many there are (``count > L``:
+    some were dropped, the caller raises ``CANDIDATE_OVERFLOW``)."""
+    return compact_mask(idx < idx.shape[0], capacity)
 
 
 def _build_wall_list(params, pstate: PairState, position, radius, alive) -> PairState:
@@ -174,6 +202,9 @@ def reallocate_pairs(scene, params, state, old: PairState, start: PairState | No
 
     ahead = None
     active = grown(old.active_slots, old.max_active, ErrorCode.CONTACT_OVERFLOW)
+    # C K (None) where every entry is evaluated; else the candidate list, grown as the others
+    candidates = None if old.active_slots is None else grown(old.candidates, old.max_candidates,
+                                                             ErrorCode.CANDIDATE_OVERFLOW)
     wall = grown(old.wall_slots, old.max_wall, ErrorCode.WALL_LIST_OVERFLOW)
     if grow_list and end_state is not None:
         # the sizes the end state needs (x the allocation's multiplier): a better guess than 2x
@@ -185,12 +216,14 @@ def reallocate_pairs(scene, params, state, old: PairState, start: PairState | No
             cells = max(cells, ahead.nbrs.config.cell_capacity)
         if active is not None:
             active = max(active, ahead.active_slots.shape[0])
+        if candidates is not None:
+            candidates = max(candidates, ahead.candidates.shape[0])
         if wall is not None:
             wall = max(wall, ahead.wall_slots.shape[0])
     new = allocate_pairs(scene, params, state, max_neighbors=k, cell_capacity=cells, active_capacity=active,
-                         wall_capacity=wall, separation_cache=old.gap is not None)
+                         wall_capacity=wall, candidate_capacity=candidates, separation_cache=old.gap is not None)
     if start is not None:
-        spring, gap = move_history(start, new.nbrs.idx)
+        spring, gap = move_history(start, new.nbrs.idx, new.candidates)
         new = dataclasses.replace(new, spring=spring, gap=gap, seen_key=start.seen_key)
     return (new, ahead) if with_end_list else new
 
@@ -199,84 +232,112 @@ def overflowed(pstate: PairState):
     return nb.did_overflow(pstate.nbrs)
 
 
-def move_springs(spring, partner, flat, new_idx):
-    """The springs of a list (``spring`` (C, K, d), ``partner`` (C, K)) moved to the same
-    pairs of a new list ``new_idx`` (C, K'), any width; pairs not in the new list are
-    dropped (they were not touching: the new list holds every pair within reach).
+def move_springs(spring, old_idx, old_candidates, entries, new_idx, new_candidates):
+    """The springs of a list moved to the same pairs of a new list; pairs not in the new
+    list are dropped (they were not touching: the new list holds every pair within reach).
 
-    ``flat`` (M,): the entries that can hold a spring (the active pairs evaluated at the
-    last step; the others are zero), or None for all C K.  A pair sits in the same row
-    (its owner's, :func:`~jaxbreak.broadphase.neighbors.owner_row`) of both lists, so each
-    spring is looked up in its own row of the new list:
-    M K' compares, not C K K' (50 M for 2 000 slots of 160 fragments' neighbours: the
-    cost of every rebuild of a breaking charge).  Any per-pair payload moves the same way
-    (the separation cache: :func:`move_history`).
+    ``spring`` (L, d): one per candidate of the old list ``old_idx`` (C, K), whose
+    candidates (flat entries, :func:`_candidate_list`) are ``old_candidates`` (L,);
+    ``entries`` (M,): the candidates that can hold a spring (the active pairs evaluated at
+    the last step; the others are zero), or None for all L; ``new_idx`` (C, K'), any width,
+    and its candidates ``new_candidates`` (L',).  Returns (L', d).  A pair sits in the same
+    row (its owner's, :func:`~jaxbreak.broadphase.neighbors.owner_row`) of both lists, so
+    each spring is looked up in its own row of the new list (M K' compares, not C K K')
+    and then in the new candidates, which increase (a binary search).  Any per-pair payload
+    moves the same way (the separation cache: :func:`move_history`).
     """
-    C, K = partner.shape
+    C, K = old_idx.shape
     K_new = new_idx.shape[1]
-    if flat is None:
-        flat = jnp.arange(C * K, dtype=jnp.int32)
-    live = flat < C * K
-    f = jnp.minimum(flat, C * K - 1).astype(jnp.int32)
+    L, L_new = old_candidates.shape[0], new_candidates.shape[0]
+    if entries is None:
+        entries = jnp.arange(L, dtype=jnp.int32)
+    e = jnp.minimum(entries, L - 1)
+    flat = old_candidates[e]
+    live = (entries < L) & (flat < C * K)
+    f = jnp.minimum(flat, C * K - 1)
     i = f // K
-    j = partner.reshape(-1)[f]
+    j = old_idx.reshape(-1)[f]
     hit = new_idx[i] == j[:, None]                                              # (M, K')
-    found = live & (j < C) & jnp.any(hit, axis=1)
-    dest = jnp.where(found, i.astype(jnp.int32) * K_new + jnp.argmax(hit, axis=1).astype(jnp.int32), C * K_new)
-    d = spring.shape[2:]
-    moved = jnp.zeros((C * K_new,) + d, spring.dtype).at[dest].set(spring.reshape((-1,) + d)[f], mode="drop")
-    return moved.reshape((C, K_new) + d)
+    dest = i.astype(jnp.int32) * K_new + jnp.argmax(hit, axis=1).astype(jnp.int32)
+    at = jnp.minimum(jnp.searchsorted(new_candidates, dest).astype(jnp.int32), L_new - 1)
+    found = live & (j < C) & jnp.any(hit, axis=1) & (new_candidates[at] == dest)
+    d = spring.shape[1:]
+    return jnp.zeros((L_new,) + d, spring.dtype).at[jnp.where(found, at, L_new)].set(spring[e], mode="drop")
 
 
-def move_history(pstate: "PairState", new_idx):
+def move_history(pstate: "PairState", new_idx, new_candidates):
     """``(spring, gap)``: the pair history of ``pstate`` (tangential springs and, with a
     separation cache, the proven gaps; else None) moved to the list ``new_idx`` (C, K')
-    in one pass (:func:`move_springs`)."""
+    with candidates ``new_candidates`` in one pass (:func:`move_springs`)."""
+    move = functools.partial(move_springs, old_idx=pstate.nbrs.idx, old_candidates=pstate.candidates,
+                             entries=pstate.active_slots, new_idx=new_idx, new_candidates=new_candidates)
     if pstate.gap is None:
-        return move_springs(pstate.spring, pstate.partner, pstate.active_slots, new_idx), None
-    both = jnp.concatenate([pstate.spring, pstate.gap[..., None].astype(pstate.spring.dtype)], axis=-1)
-    moved = move_springs(both, pstate.partner, pstate.active_slots, new_idx)
-    return moved[..., :3], moved[..., 3].astype(pstate.gap.dtype)
+        return move(pstate.spring), None
+    moved = move(jnp.concatenate([pstate.spring, pstate.gap[:, None].astype(pstate.spring.dtype)], axis=-1))
+    return moved[:, :3], moved[:, 3].astype(pstate.gap.dtype)
 
 
 def _bounding_overlap(idx, position, bounding_radius, alive):
     """(C, K) bool: list entries whose partner is alive and whose bounding spheres overlap."""
     C = idx.shape[0]
-    xj, rj, aj = pad_row(position)[idx], pad_row(bounding_radius)[idx], pad_row(alive)[idx]
-    d = xj - position[:, None, :]
+    i = jnp.broadcast_to(jnp.arange(C, dtype=jnp.int32)[:, None], idx.shape)
+    return _spheres_overlap(i, idx, position, bounding_radius, alive)
+
+
+def _spheres_overlap(i, j, position, bounding_radius, alive):
+    """Pairs ``i``, ``j`` (any shape, C = none) both alive with overlapping bounding spheres."""
+    C = position.shape[0]
+    take = lambda x, k: pad_row(x)[k]
+    d = take(position, j) - take(position, i)
     dist2 = d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]
-    reach = bounding_radius[:, None] + rj
-    return (idx < C) & alive[:, None] & aj & (dist2 < reach * reach)
+    reach = take(bounding_radius, i) + take(bounding_radius, j)
+    return (i < C) & (j < C) & take(alive, i) & take(alive, j) & (dist2 < reach * reach)
+
+
+def candidate_pairs(pstate: "PairState"):
+    """``(i, j)`` (L,) each: the rows and partners of the candidates (C where padding)."""
+    idx = pstate.nbrs.idx
+    C, K = idx.shape
+    cand = pstate.candidates
+    real = cand < C * K
+    f = jnp.minimum(cand, C * K - 1)
+    return jnp.where(real, f // K, C).astype(jnp.int32), jnp.where(real, idx.reshape(-1)[f], C)
 
 
 def pair_entries(pstate: "PairState", idx, position, bounding_radius, alive):
-    """The candidate pairs the narrow phase evaluates: ``(i, j, flat, count)`` (E,) each.
+    """The candidate pairs the narrow phase evaluates: ``(i, j, entry, count)`` (E,) each.
 
     With an active-pair capacity (``pstate.active_slots``), only candidates whose bounding
     spheres overlap (the only ones that can touch) are kept, compacted to that static
-    length and padded with i = j = C, flat = C K; else all C K entries of the list.
-    ``flat = i K + k`` addresses the (C, K) spring array.
+    length and padded with i = j = C, entry = L; else all L candidates.  ``entry`` is the
+    candidate's position in ``pstate.candidates``, which addresses the pair history
+    (``spring``, ``gap``: (L, ...)).  ``idx`` must be ``pstate.nbrs.idx``.
     """
-    C, K = idx.shape
-    j_all = idx.reshape(-1)
+    i, j = candidate_pairs(pstate)
+    L = i.shape[0]
     if pstate.active_slots is None:
-        flat = jnp.arange(C * K, dtype=jnp.int32)
-        return flat // K, j_all, flat, jnp.zeros((), jnp.int32)
-    flat, count = compact_mask(_bounding_overlap(idx, position, bounding_radius, alive),
-                                  pstate.active_slots.shape[0])
-    live = flat < C * K
-    return jnp.where(live, flat // K, C), jnp.where(live, pad_row(j_all)[jnp.minimum(flat, C * K)], C), flat, count
+        return i, j, jnp.arange(L, dtype=jnp.int32), jnp.zeros((), jnp.int32)
+    entry, count = compact_mask(_spheres_overlap(i, j, position, bounding_radius, alive)[:, None],
+                                pstate.active_slots.shape[0])
+    live = entry < L
+    e = jnp.minimum(entry, L - 1)
+    C = position.shape[0]
+    return jnp.where(live, i[e], C), jnp.where(live, j[e], C), entry, count
 
 
 def broad_phase(cfg, params, state, geo, pstate: PairState) -> PairState:
     """Rebuild the neighbour list if a particle moved more than skin/2 or ``alive``
-    changed; on a rebuild, move the springs to their partners' new rows and re-select the
-    particle-plane entries."""
+    changed; on a rebuild, compact its candidates, move the pair history to them and
+    re-select the particle-plane entries."""
     nbrs = nb.maybe_update(pstate.nbrs, state.position, geo.radius, state.alive)
 
     def rebuilt():
-        spring, gap = move_history(pstate, nbrs.idx)
-        new = dataclasses.replace(pstate, nbrs=nbrs, spring=spring, gap=gap, partner=nbrs.idx)
+        candidates, count = _candidate_list(nbrs.idx, pstate.candidates.shape[0])
+        bit = jnp.where(count > candidates.shape[0], ErrorCode.CANDIDATE_OVERFLOW, 0).astype(jnp.int32)
+        spring, gap = move_history(pstate, nbrs.idx, candidates)
+        new = dataclasses.replace(pstate, nbrs=dataclasses.replace(nbrs, error=nbrs.error | bit),
+                                  candidates=candidates, max_candidates=jnp.maximum(pstate.max_candidates, count),
+                                  spring=spring, gap=gap)
         return _build_wall_list(params, new, state.position, geo.radius, state.alive)
 
     return jax.lax.cond(nbrs.build_count != pstate.nbrs.build_count, rebuilt,
@@ -327,19 +388,19 @@ def _class_pairs(cfg, params, state, pstate: PairState):
     from jaxbreak.world.state import capacity_bucket
 
     shapes = params.shapes
-    idx = pstate.nbrs.idx
-    sid = state.shape_id
-    sid_j = pad_row(sid)[idx]
-    over = _bounding_overlap(idx, state.position, shapes.radius[sid], state.alive)
-    over = over & ~shapes.is_sphere[sid][:, None] & ~shapes.is_sphere[sid_j]
+    sid = pad_row(state.shape_id)
+    ci, cj = candidate_pairs(pstate)
+    over = _spheres_overlap(ci, cj, state.position, shapes.radius[state.shape_id], state.alive)
+    over = over & ~shapes.is_sphere[sid[ci]] & ~shapes.is_sphere[sid[cj]]
     if pstate.gap is not None:   # pairs whose separation is proven are not tested (step.pairs)
         over = over & (pstate.gap <= 0)
-    rows, cols = np.nonzero(np.asarray(over))
-    n = len(rows)
+    sel = np.flatnonzero(np.asarray(over))
+    n = len(sel)
     size = capacity_bucket(max(n, 1), minimum=256)          # few distinct lengths: few compiles
     i = np.zeros(size, np.int32)
     j = np.zeros(size, np.int32)
-    i[:n], j[:n] = rows, np.asarray(idx)[rows, cols]
+    i[:n], j[:n] = np.asarray(ci)[sel], np.asarray(cj)[sel]
+    sid = state.shape_id
     sep, cls, facing = (np.asarray(x)[:n] for x in _pair_tests(
         shapes.features, shapes.pair_bucket, sid, quat.to_matrix(state.orientation), state.position,
         jnp.asarray(i), jnp.asarray(j), tuple(map(tuple, cfg.pair_buckets))))
@@ -419,8 +480,8 @@ def resize_pairs(pstate: PairState, capacity: int, n_planes: int) -> PairState:
     new_nbrs = dataclasses.replace(
         nbrs, idx=partners(nbrs.idx), ref_positions=rows(nbrs.ref_positions, 0), ref_radii=rows(nbrs.ref_radii, 0),
         ref_alive=rows(nbrs.ref_alive, False), config=nb.config_with_capacity(nbrs.config, capacity))
+    # candidates i K + k keep their addresses (only the padding moves); the history and the
+    # active list are per candidate, so they stay as they are
     return dataclasses.replace(
-        pstate, nbrs=new_nbrs, spring=rows(pstate.spring, 0), partner=partners(pstate.partner),
-        active_slots=flat(pstate.active_slots, K), wall_slots=flat(pstate.wall_slots, n_planes),
-        gap=None if pstate.gap is None else rows(pstate.gap, 0),
+        pstate, nbrs=new_nbrs, candidates=flat(pstate.candidates, K), wall_slots=flat(pstate.wall_slots, n_planes),
         seen_key=None if pstate.seen_key is None else rows(pstate.seen_key, 0))

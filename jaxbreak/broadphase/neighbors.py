@@ -64,6 +64,8 @@ Error bits (``nbrs.error``, an ``int32`` scalar):
   (the compacted list the narrow phase runs on).
 * ``WALL_LIST_OVERFLOW``: set by ``jaxbreak.pairs`` at a build: more particle-plane
   entries within reach than the wall list holds.
+* ``CANDIDATE_OVERFLOW``: set by :mod:`jaxbreak.broadphase.contact_lists` at a build: the
+  list holds more real pairs than its compacted candidate list.
 
 Rebuild criterion (:func:`needs_rebuild`): an alive particle moved by more than
 ``skin / 2`` since the last build (radius growth counts as motion), or the alive mask
@@ -129,6 +131,7 @@ __all__ = [
     "OUTSIDE_GRID",
     "CONTACT_OVERFLOW",
     "WALL_LIST_OVERFLOW",
+    "CANDIDATE_OVERFLOW",
     "OVERFLOW_BITS",
 ]
 
@@ -141,6 +144,7 @@ INVALID_INPUT = int(ErrorCode.INVALID_INPUT)
 OUTSIDE_GRID = int(ErrorCode.OUTSIDE_GRID)
 CONTACT_OVERFLOW = int(ErrorCode.CONTACT_OVERFLOW)
 WALL_LIST_OVERFLOW = int(ErrorCode.WALL_LIST_OVERFLOW)
+CANDIDATE_OVERFLOW = int(ErrorCode.CANDIDATE_OVERFLOW)
 #: the bits that mean "the list may be missing pairs" (grow and re-run); INVALID_INPUT is
 #: fatal (non-finite input: growing the list cannot help) and OUTSIDE_GRID a warning.
 OVERFLOW_BITS = int(LIST_OVERFLOW)

@@ -38,6 +38,7 @@ class ErrorCode(enum.IntFlag):
     PAIR_BUCKET_OVERFLOW = 4096  # more active pairs of one shape-size class than its capacity
     RECORD_OVERFLOW = 8192     # a recorded particle had more pair contacts than contact_record's max_pairs
     SAT_OVERFLOW = 16384       # more pairs of one size class left by the facing faces than its full-SAT capacity
+    CANDIDATE_OVERFLOW = 32768  # more real pairs in the neighbour list than its compacted candidate list holds
 
 
 _TEXT = {
@@ -56,6 +57,7 @@ _TEXT = {
     ErrorCode.PAIR_BUCKET_OVERFLOW: "more active pairs of one shape-size class than its pair capacity",
     ErrorCode.SAT_OVERFLOW: "more pairs of one shape-size class left by the facing-face test than its "
                             "full-SAT capacity",
+    ErrorCode.CANDIDATE_OVERFLOW: "candidate-list capacity exceeded (pairs of the neighbour list)",
     ErrorCode.RECORD_OVERFLOW: "a recorded particle had more pair contacts than contact_record's max_pairs "
                                "(raise max_pairs)",
 }
@@ -68,7 +70,7 @@ FATAL = (ErrorCode.NAN | ErrorCode.ESCAPED | ErrorCode.INVALID_INPUT | ErrorCode
 NONFINITE = ErrorCode.NAN | ErrorCode.INVALID_INPUT
 #: Bits of a contact list that may be missing pairs: grow that list and re-run the chunk.
 LIST_OVERFLOW = (ErrorCode.NEIGHBOR_OVERFLOW | ErrorCode.CELL_OVERFLOW | ErrorCode.RADIUS_OVERFLOW
-                 | ErrorCode.CONTACT_OVERFLOW | ErrorCode.WALL_LIST_OVERFLOW)
+                 | ErrorCode.CONTACT_OVERFLOW | ErrorCode.WALL_LIST_OVERFLOW | ErrorCode.CANDIDATE_OVERFLOW)
 #: Bits the runner can clear by growing a static capacity and re-running the chunk.
 RETRYABLE = (LIST_OVERFLOW | ErrorCode.WALL_OVERFLOW | ErrorCode.SLOT_OVERFLOW | ErrorCode.PAIR_BUCKET_OVERFLOW
              | ErrorCode.SAT_OVERFLOW)

@@ -52,14 +52,14 @@ def rounding_scale(state, geo, i, j):
             take(geo.radius, i) + take(geo.radius, j))
 
 
-def remaining_separation(pairs: PairState, state, geo, i, j, flat, dt, scale=None):
-    """(E,) [m]: the cached gap of entries ``flat`` (pairs ``i``, ``j``, (E,) each) less the
+def remaining_separation(pairs: PairState, state, geo, i, j, entry, dt, scale=None):
+    """(E,) [m]: the cached gap of candidates ``entry`` (pairs ``i``, ``j``, (E,) each) less the
     most the two bodies' points can have moved towards each other in the last drift (see the
     module docstring); positive: the pair cannot touch.  Slots whose key changed since the
     gaps were stored (a new particle) count as unknown (0).  ``scale``: the pairs'
     :func:`rounding_scale`, if the caller has it."""
     take = lambda x, k: pad_row(x)[k]
-    gap = pad_row(pairs.gap.reshape(-1))[flat]
+    gap = pad_row(pairs.gap)[entry]
     new = jnp.any(state.key != pairs.seen_key, axis=1)
     gap = jnp.where(take(new, i) | take(new, j), 0, gap)
     if scale is None:
@@ -80,16 +80,15 @@ def pair_stage(cfg, params, state, geo, pairs: PairState, forces: Forces, select
     particles' pair contacts in ``forces.contacts["pair"]`` (overflow: a bit in ``state``)."""
     C = state.capacity
     nbrs, spring = pairs.nbrs, pairs.spring
-    idx = nbrs.idx
-    K = idx.shape[1]
+    L = pairs.candidates.shape[0]
     with jax.named_scope("entries"):
-        i, j, flat, count = pair_entries(pairs, idx, state.position, geo.radius, state.alive)
+        i, j, entry, count = pair_entries(pairs, nbrs.idx, state.position, geo.radius, state.alive)
     slots, max_active = pairs.active_slots, pairs.max_active
     if slots is not None:
         overflow = count > slots.shape[0]
         nbrs = dataclasses.replace(nbrs, error=nbrs.error | jnp.where(
             overflow, ErrorCode.CONTACT_OVERFLOW, 0).astype(jnp.int32))
-        slots, max_active = flat, jnp.maximum(max_active, count)
+        slots, max_active = entry, jnp.maximum(max_active, count)
     alive = pad_row(state.alive)
     valid = (j < C) & alive[i] & alive[j]
     cache = pairs.gap is not None and cfg.bucketed_pairs
@@ -97,7 +96,7 @@ def pair_stage(cfg, params, state, geo, pairs: PairState, forces: Forces, select
     if cache:
         with jax.named_scope("separation_cache"):
             scale = rounding_scale(state, geo, i, j)   # also the margin of the gaps kept below
-            remaining = remaining_separation(pairs, state, geo, i, j, flat, cfg.dt, scale)
+            remaining = remaining_separation(pairs, state, geo, i, j, entry, cfg.dt, scale)
             apart = remaining > 0
             evaluate = valid & ~apart
     with jax.named_scope("geometry"):
@@ -108,7 +107,7 @@ def pair_stage(cfg, params, state, geo, pairs: PairState, forces: Forces, select
         state = state.replace(errors=state.errors | class_overflow)
     take = lambda x, k: pad_row(x)[k]
     E = i.shape[0]
-    springs_in = pad_row(spring.reshape(C * K, 3))
+    springs_in = pad_row(spring)
 
     def contacts(e):
         """Responses of the entries ``e`` (indices into the E entries; E: none), their sums per
@@ -117,7 +116,7 @@ def pair_stage(cfg, params, state, geo, pairs: PairState, forces: Forces, select
         k = jnp.minimum(e, E - 1)
         ii, jj = jnp.where(ok, i[k], C), jnp.where(ok, j[k], C)
         dep, nrm = jnp.where(ok, depth[k], -1), normal[k]
-        fl = jnp.where(ok, flat[k], C * K)
+        fl = jnp.where(ok, entry[k], L)
         mat_i, mat_j = take(state.material_id, ii), take(state.material_id, jj)
         # a sphere B's contact point at R_B - share·δ (materials.overlap_share: mid-overlap for
         # equal materials), as against a wall: the same lever arm on a huge sphere as on a plane
@@ -134,7 +133,7 @@ def pair_stage(cfg, params, state, geo, pairs: PairState, forces: Forces, select
                           jnp.concatenate([r.torque_b, r.torque_a]), jnp.concatenate([r.normal_force, r.normal_force]),
                           jnp.concatenate([r.touching, r.touching]), C)
         # entries not responded here do not touch: their springs are dropped (zero)
-        held = jnp.zeros((C * K, 3), r.spring.dtype).at[fl].set(r.spring, mode="drop").reshape(C, K, 3)
+        held = jnp.zeros((L, 3), r.spring.dtype).at[fl].set(r.spring, mode="drop")
         return sums, held, (ii, jj, r)
 
     with jax.named_scope("respond"):
@@ -151,7 +150,7 @@ def pair_stage(cfg, params, state, geo, pairs: PairState, forces: Forces, select
     if cache:   # pairs tested now keep what they proved (less a rounding margin), the others shrink
         margin = 16 * jnp.finfo(depth.dtype).eps * scale
         kept = jnp.where(apart, remaining, jnp.maximum(found[4] - margin, 0)).astype(pairs.gap.dtype)
-        gap = jnp.zeros((C * K,), kept.dtype).at[flat].set(kept, mode="drop").reshape(C, K)
+        gap = jnp.zeros((L,), kept.dtype).at[entry].set(kept, mode="drop")
         pairs = dataclasses.replace(pairs, gap=gap, seen_key=state.key)
     forces = forces.add(*out)
     if select is not None:

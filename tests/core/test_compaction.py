@@ -80,17 +80,19 @@ def _assert_same_motion(run, ref):
 
 @pytest.mark.slow
 def test_compacted_walls_and_pairs_equal_all_entries_and_recover_from_overflow():
-    """With particle contacts the wall list is re-selected at each neighbour-list build and
-    the pairs whose bounding spheres overlap are compacted every step."""
+    """With particle contacts the wall list is re-selected and the list's pairs compacted
+    into candidates at each neighbour-list build, and the candidates whose bounding spheres
+    overlap are compacted every step."""
     scene, state = _mixed_scene()
     ref = simulate(scene, state, 6000, chunk_steps=2000, wall_capacity=None, active_capacity=None)
     assert ref.nbrs.wall_slots is None and ref.nbrs.active_slots is None
     touching = np.asarray(ref.state.position)[:18, 2] < 0.05      # many rest on the floor or shelf
     assert touching.sum() >= 3
-    # capacities of one entry: both lists overflow, the runner doubles them and re-runs chunks
-    small = simulate(scene, state, 6000, chunk_steps=2000, wall_capacity=1, active_capacity=1)
+    # capacities of one entry: the lists overflow, the runner grows them and re-runs chunks
+    small = simulate(scene, state, 6000, chunk_steps=2000, wall_capacity=1, active_capacity=1, candidate_capacity=1)
     assert small.reallocations >= 2
     assert small.nbrs.wall_slots.shape[0] > 1 and small.nbrs.active_slots.shape[0] > 1
+    assert small.nbrs.candidates.shape[0] >= int(np.sum(np.asarray(small.nbrs.nbrs.idx) < 20))
     for run in (small, simulate(scene, state, 6000, chunk_steps=2000)):
         _assert_same_motion(run, ref)
 

@@ -85,15 +85,22 @@ def test_pair_class_overflow_sets_its_bit():
     assert int(st.errors) == 0
 
 
-def _brute_force_move(spring, partner, new_idx):
-    C, K = partner.shape
-    out = np.zeros((C, new_idx.shape[1], 3), spring.dtype)
-    for i in range(C):
-        for k, j in enumerate(partner[i]):
-            if j < C:
-                hit = np.flatnonzero(new_idx[i] == j)
-                if len(hit):
-                    out[i, hit[0]] = spring[i, k]
+def _candidates(idx, spare):
+    """The real entries of a list, flat and increasing, padded with C K (``spare`` extra)."""
+    C, K = idx.shape
+    flat = np.flatnonzero(idx.reshape(-1) < C)
+    return np.concatenate([flat, np.full(spare, C * K)]).astype(np.int32)
+
+
+def _brute_force_move(spring, old, old_cand, new, new_cand):
+    """By pair identity: each old candidate's (row, partner) -> its spring; each new
+    candidate takes the spring of the same pair, zero if the pair is new."""
+    C, K = old.shape
+    held = {(f // K, old.reshape(-1)[f]): spring[p] for p, f in enumerate(old_cand) if f < C * K}
+    out = np.zeros((len(new_cand), 3), spring.dtype)
+    for p, f in enumerate(new_cand):
+        if f < C * new.shape[1]:
+            out[p] = held.get((f // new.shape[1], new.reshape(-1)[f]), 0)
     return out
 
 
@@ -117,16 +124,25 @@ def test_moved_springs_equal_brute_force_match(C, K, K_new):
             if j < C and j in seen:
                 row[k] = C
             seen.add(j)
-    spring = rng.normal(size=(C, K, 3)).astype(np.float32)
-    spring[old >= C] = 0
-    expected = _brute_force_move(spring, old, new)
-    got = jax.jit(move_springs)(jnp.asarray(spring), jnp.asarray(old, jnp.int32), None, jnp.asarray(new, jnp.int32))
+    old_cand, new_cand = _candidates(old, 3), _candidates(new, 7)
+    spring = rng.normal(size=(len(old_cand), 3)).astype(np.float32)
+    spring[old_cand >= C * K] = 0
+    expected = _brute_force_move(spring, old, old_cand, new, new_cand)
+    assert expected.any()                                 # some pairs kept their springs
+    args = lambda entries: (jnp.asarray(spring), jnp.asarray(old, jnp.int32), jnp.asarray(old_cand), entries,
+                            jnp.asarray(new, jnp.int32), jnp.asarray(new_cand))
+    got = jax.jit(move_springs)(*args(None))
     np.testing.assert_array_equal(np.asarray(got), expected)
-    # only the listed entries hold springs: the others are never read
-    flat = np.flatnonzero(old.reshape(-1) < C).astype(np.int32)
-    flat = np.concatenate([flat, np.full(5, C * K, np.int32)])
-    got = move_springs(jnp.asarray(spring), jnp.asarray(old, jnp.int32), jnp.asarray(flat), jnp.asarray(new, jnp.int32))
+    # only the listed candidates hold springs: the others are never read
+    entries = np.concatenate([np.flatnonzero(old_cand < C * K), np.full(5, len(old_cand))]).astype(np.int32)
+    got = move_springs(*args(jnp.asarray(entries)))
     np.testing.assert_array_equal(np.asarray(got), expected)
+    # the candidates come from the list as the step compacts them (contact_lists._candidate_list)
+    from jaxbreak.broadphase.contact_lists import _candidate_list
+
+    cand, count = _candidate_list(jnp.asarray(new, jnp.int32), len(new_cand))
+    assert int(count) == np.count_nonzero(new < C)
+    np.testing.assert_array_equal(np.asarray(cand), new_cand)
 
 
 def _fragments(dtype, n=120, seed=11):

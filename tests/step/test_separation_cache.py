@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxbreak.broadphase.contact_lists import allocate_pairs, pair_capacities_for, pair_entries
+from jaxbreak.broadphase.contact_lists import allocate_pairs, candidate_pairs, pair_capacities_for, pair_entries
 from jaxbreak.core import quaternion as quat
 from jaxbreak.core.quaternion import random_np
 from jaxbreak.physics import narrowphase as nph
@@ -74,8 +74,8 @@ def test_skipped_pairs_never_overlap_in_a_colliding_cluster():
     @jax.jit
     def skipped(state, pairs):
         geo = particle_geometry(cfg, params, state)
-        i, j, flat, _ = pair_entries(pairs, pairs.nbrs.idx, state.position, geo.radius, state.alive)
-        return i, j, (remaining_separation(pairs, state, geo, i, j, flat, cfg.dt) > 0) & (j < state.capacity)
+        i, j, entry, _ = pair_entries(pairs, pairs.nbrs.idx, state.position, geo.radius, state.alive)
+        return i, j, (remaining_separation(pairs, state, geo, i, j, entry, cfg.dt) > 0) & (j < state.capacity)
 
     skipped_before, skip_counts, touching, late = set(), [], 0, 0
     for _ in range(80):
@@ -91,8 +91,8 @@ def test_skipped_pairs_never_overlap_in_a_colliding_cluster():
         state, pairs, n_contacts = step(params, state, pairs)
         assert int(state.errors) == 0 and not bool(pairs.nbrs.error)
         touch = np.asarray(pairs.spring).any(axis=-1)       # pairs in contact hold a spring
-        rows, cols = np.nonzero(touch)
-        now = set(zip(rows.tolist(), np.asarray(pairs.nbrs.idx)[rows, cols].tolist()))
+        ci, cj = map(np.asarray, candidate_pairs(pairs))
+        now = set(zip(ci[touch].tolist(), cj[touch].tolist()))
         touching += len(now)
         late += len(now & skipped_before)
     print("skipped share (median)", np.median(skip_counts), "touching pair-steps", touching, "of them skipped before", late)
@@ -162,12 +162,12 @@ def test_a_new_particle_in_a_slot_forgets_its_gaps_and_sizing_counts_only_tested
     after = sum(pair_capacities_for(cfg, params, state1, pairs1, multiplier=1.0)[0])
     assert after < before, (after, before)
     geo = particle_geometry(cfg, params, state1)
-    i, j, flat, _ = pair_entries(pairs1, pairs1.nbrs.idx, state1.position, geo.radius, state1.alive)
-    remaining = np.asarray(remaining_separation(pairs1, state1, geo, i, j, flat, cfg.dt))
+    i, j, entry, _ = pair_entries(pairs1, pairs1.nbrs.idx, state1.position, geo.radius, state1.alive)
+    remaining = np.asarray(remaining_separation(pairs1, state1, geo, i, j, entry, cfg.dt))
     live = np.asarray(j) < n
     assert (remaining[live] > 0).sum() > 10
     k = int(np.asarray(i)[live][np.argmax(remaining[live])])         # a slot with a proven gap
     reborn = state1.replace(key=state1.key.at[k].set(state1.key[k] + 1))
-    again = np.asarray(remaining_separation(pairs1, reborn, geo, i, j, flat, cfg.dt))
+    again = np.asarray(remaining_separation(pairs1, reborn, geo, i, j, entry, cfg.dt))
     mine = live & ((np.asarray(i) == k) | (np.asarray(j) == k))
     assert np.all(again[mine] <= 0) and np.array_equal(again[live & ~mine], remaining[live & ~mine])
