@@ -20,8 +20,8 @@ from typing import Callable
 import jax
 import numpy as np
 
-from jaxbreak.broadphase.contact_lists import (allocate_pairs, overflowed, pair_capacities_for, reallocate_pairs,
-                                              resize_pairs, wall_capacity_for)
+from jaxbreak.broadphase.contact_lists import (allocate_pairs, chunk_start, overflowed, pair_capacities_for,
+                                              reallocate_pairs, resize_pairs, shrink_if_slack, wall_capacity_for)
 from jaxbreak.core.devices import batch_compiler_options, batch_sharding, check_devices
 from jaxbreak.core.errors import LIST_OVERFLOW, NONFINITE, RETRYABLE, ErrorCode, describe_errors
 from jaxbreak.core.progress import Progress, note
@@ -360,8 +360,11 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
 
     t_start = time.perf_counter()
     retried_nonfinite = False     # this chunk was re-run after a non-finite state with a capacity overflow
+    shrunk = False                # the pair lists were cut once after a burst (shrink_if_slack)
+    seen = {"max_active": 0, "max_candidates": 0, "max_wall": 0}   # the run's maxima (the lists count per chunk)
     while done < n_steps:
         n = min(chunk_steps if frame_every is None else interval[starts.index(done % frame_every)], n_steps - done)
+        pairs = chunk_start(pairs)
         if layout is not None:
             state = layout.put(state)   # each device its members (a no-op once placed)
         exe = _executable(cfg, n, record, batched, (params, state, pairs), timings)
@@ -450,6 +453,13 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
             continue
         state, pairs = new_state, new_pairs
         retried_nonfinite = False
+        if pairs is not None:
+            seen = {k: max(v, int(getattr(pairs, k))) for k, v in seen.items() if getattr(pairs, k) is not None}
+            if not shrunk and done + n < n_steps:
+                # after a burst (fragments flying apart) every step pays for the burst's lists
+                smaller = shrink_if_slack(pairs, int(np.sum(np.asarray(state.alive))))
+                if smaller is not None:
+                    pairs, shrunk = smaller, True
         errors = _bits(state.errors)
         records.append(jax.tree_util.tree_map(np.asarray, rec))
         done += n
@@ -468,6 +478,8 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
             save_checkpoint()
             last_checkpoint = time.perf_counter()
     bar.close()
+    if pairs is not None:   # the run's maxima, not the last chunk's
+        pairs = dataclasses.replace(pairs, **{k: jax.numpy.asarray(v, jax.numpy.int32) for k, v in seen.items()})
     if slots.fixed and slots.growing:
         state = resize_state(state, slots.storage)
         if pairs is not None:

@@ -36,7 +36,7 @@ from jaxbreak.physics.planes import plane_reach
 
 __all__ = ["PairState", "allocate_pairs", "reallocate_pairs", "overflowed", "broad_phase", "pair_entries",
            "wall_capacity_for", "pair_capacity_for", "pair_capacities_for", "resize_pairs", "move_springs",
-           "move_history", "candidate_pairs"]
+           "move_history", "candidate_pairs", "shrink_if_slack", "chunk_start"]
 
 
 @jax.tree_util.register_dataclass
@@ -226,6 +226,47 @@ def reallocate_pairs(scene, params, state, old: PairState, start: PairState | No
         spring, gap = move_history(start, new.nbrs.idx, new.candidates)
         new = dataclasses.replace(new, spring=spring, gap=gap, seen_key=start.seen_key)
     return (new, ahead) if with_end_list else new
+
+
+def shrink_if_slack(pstate: PairState, n_live: int, *, multiplier: float = 1.5) -> PairState | None:
+    """Host: shorter active-pair and candidate lists when both would be at most half as
+    long sized for what the last chunk needed, else None.  The new lengths are what
+    :func:`allocate_pairs` gives on "auto": ``multiplier`` x the need (``max_active``,
+    ``max_candidates``, counted since the chunk's start, and the candidates now), at least
+    N/4 and N (``n_live`` alive particles).
+
+    For the flight after a burst: a breaking charge sizes its lists for the burst of new
+    fragment pairs (the 160-particle charge: 104 940 active pairs and 221 615 candidates)
+    and then needs far fewer as the fragments fly apart, while every step pays for the
+    lists' length.  Exact: both lists hold their real entries first, in increasing order,
+    then padding, so the cut drops padding only and every candidate keeps its history.
+    One compile; the runner does it at most once a run (a list that grows again is grown
+    as any other: re-allocated and the chunk re-run)."""
+    if pstate.active_slots is None:
+        return None
+    C, K = pstate.nbrs.idx.shape
+    L, M = pstate.candidates.shape[0], pstate.active_slots.shape[0]
+    n_live = max(int(n_live), 1)
+    need_c = max(int(pstate.max_candidates), int(jnp.sum(pstate.candidates < C * K)))
+    need_a = max(int(pstate.max_active), int(jnp.sum(pstate.active_slots < L)))
+    new_l = max(math.ceil(multiplier * need_c), n_live, 1)
+    new_m = min(max(math.ceil(multiplier * need_a), math.ceil(n_live / 4), 1), new_l)
+    if not (2 * new_l <= L and 2 * new_m <= M):
+        return None
+    slots = pstate.active_slots[:new_m]
+    return dataclasses.replace(
+        pstate, candidates=pstate.candidates[:new_l], spring=pstate.spring[:new_l],
+        gap=None if pstate.gap is None else pstate.gap[:new_l],
+        active_slots=jnp.where(slots >= L, new_l, slots).astype(slots.dtype))
+
+
+def chunk_start(pstate: PairState | None) -> PairState | None:
+    """``pstate`` with its 'most seen' counters at zero: what a chunk needs is then what
+    it counted (the runner keeps the run's maxima)."""
+    if pstate is None:
+        return None
+    zero = jnp.zeros((), jnp.int32)
+    return dataclasses.replace(pstate, max_active=zero, max_candidates=zero, max_wall=zero)
 
 
 def overflowed(pstate: PairState):

@@ -188,11 +188,22 @@ def bucketed_face_sat(cfg, params, state, geo, i, j, evaluate, *, separation: bo
     sid = pad_row(state.shape_id)
     pos, rot = pad_row(state.position), pad_row(geo.rotation)
     bucket = params.shapes.pair_bucket
-    cls = jnp.maximum(bucket[sid[i]], bucket[sid[j]])
     feats = params.shapes.features
-    centre_gap = centre_line_gap(feats["support_bound"], sid[i], sid[j], rot[i], rot[j], pos[i], pos[j])
-    gap = jnp.where(evaluate, jnp.maximum(centre_gap, 0), 0).astype(dtype) if separation else None
-    evaluate = evaluate & ~(centre_gap > 0)
+    # the pairs to test, compacted once (the separation cache leaves ~12 % of a breaking
+    # charge's pairs): the centre line and the class of the pair only over those
+    pick, n_pick = compact_mask(evaluate[:, None], E)                             # indices into E
+    at = jnp.minimum(pick, E - 1)
+
+    def head(e):
+        a, b = pad_row(i)[e], pad_row(j)[e]
+        return (centre_line_gap(feats["support_bound"], sid[a], sid[b], rot[a], rot[b], pos[a], pos[b]),
+                jnp.maximum(bucket[sid[a]], bucket[sid[b]]))
+
+    centre_gap, cls = map_filled(head, pick, n_pick, PAIR_CHUNK)                 # (E,) along pick
+    picked = pick < E
+    gap = jnp.zeros((E,), dtype).at[pick].set(jnp.maximum(centre_gap, 0).astype(dtype), mode="drop") \
+        if separation else None
+    ok = picked & ~(centre_gap > 0)
     depth = jnp.full((E,), -1, dtype)
     normal = jnp.zeros((E, 3), dtype)
     point = jnp.zeros((E, 3), dtype)
@@ -201,7 +212,8 @@ def bucketed_face_sat(cfg, params, state, geo, i, j, evaluate, *, separation: bo
     sat_capacity = cfg.sat_capacity or (None,) * len(cfg.pair_buckets)
     for b, ((nv, nf), capacity, narrow) in enumerate(zip(cfg.pair_buckets, cfg.pair_capacity, sat_capacity)):
         with jax.named_scope(f"pair_class{b}"):   # profiles name each class's cost
-            sel, count = compact_mask((evaluate & (cls == b))[:, None], capacity)     # indices into E
+            sel, count = compact_mask((ok & (cls == b))[:, None], capacity)            # indices into pick
+            sel = jnp.where(sel < E, at[jnp.minimum(sel, E - 1)], E)                   # indices into E
             overflow = overflow | bit(count > capacity, ErrorCode.PAIR_BUCKET_OVERFLOW)
             if narrow is not None:   # the facing faces first: the full SAT only where they do not separate
                 facing_gap = map_filled(lambda e: facing_faces_gap(

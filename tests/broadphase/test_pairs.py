@@ -114,3 +114,23 @@ def test_reallocation_doubles_only_the_size_that_overflowed():
     assert (cells.cell_capacity, cells.max_neighbors) == (2 * L, K)
     width = reallocate_pairs(scene, params, st, flagged(nb.NEIGHBOR_OVERFLOW), end_state=st).nbrs.config
     assert (width.cell_capacity, width.max_neighbors) == (L, 2 * K)
+
+
+def test_lists_shrink_once_after_a_burst_and_the_motion_is_unchanged():
+    """27 spheres converge, collide and fly apart: the lists sized for the collision are cut
+    once the pairs have gone (``contact_lists.shrink_if_slack``), which drops padding only,
+    so the motion equals the run that evaluates every candidate (no compaction, no cut)."""
+    scene = pair_scene([sphere(0.02)], e=0.5, friction=0.3, dt=1.5e-5)
+    g = np.arange(3) * 0.06 - 0.06
+    pos = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    st = scene.make_state(capacity=27, position=pos, velocity=-pos * 30.0)
+    cut = simulate(scene, st, 4000, chunk_steps=500)
+    ref = simulate(scene, st, 4000, chunk_steps=500, active_capacity=None)
+    p = cut.pairs
+    assert ref.pairs.active_slots is None
+    # fewer slots than the run's most active pairs: only a cut can do that; the result
+    # reports the run's maxima, not the last chunk's
+    assert p.active_slots.shape[0] < int(p.max_active), (p.active_slots.shape, int(p.max_active))
+    assert p.candidates.shape[0] >= int(np.sum(np.asarray(p.nbrs.idx) < 27))
+    np.testing.assert_allclose(np.asarray(cut.state.position), np.asarray(ref.state.position), atol=1e-12)
+    np.testing.assert_allclose(np.asarray(cut.state.velocity), np.asarray(ref.state.velocity), atol=1e-9)
