@@ -127,9 +127,9 @@ def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=No
     candidate_capacity = resolve_capacity(candidate_capacity, "candidate_capacity", lambda: max(
         n_live, math.ceil(capacity_multiplier * n_real), 1))
     L = C * K if candidate_capacity is None or active_capacity is None else min(candidate_capacity, C * K)
-    candidates, n_real = _candidate_list(nbrs.idx, L)
-    if int(n_real) > L:   # a capacity given too small: the step must not run on a cut list
-        nbrs = dataclasses.replace(nbrs, error=nbrs.error | jnp.int32(ErrorCode.CANDIDATE_OVERFLOW))
+    # a capacity given too small sets the bit: the step must not run on a cut list
+    candidates, n_real, bit = _candidate_list(nbrs.idx, L)
+    nbrs = dataclasses.replace(nbrs, error=nbrs.error | bit)
     slots = None if active_capacity is None else jnp.full((min(active_capacity, L),), L, jnp.int32)
     P = len([w for w in scene.walls if w.kind == "plane"]) if scene.effects.walls else 0
     reach = lambda: int(jnp.sum(plane_reach(params.walls, state.position, radius, state.alive,
@@ -152,10 +152,11 @@ def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=No
 
 
 def _candidate_list(idx, capacity: int):
-    """``(candidates (L,), count)``: the flat entries ``i K + k`` of the real pairs of a
-    list ``idx`` (C, K), increasing, padded with C K, and how many there are (``count > L``:
-    some were dropped, the caller raises ``CANDIDATE_OVERFLOW``)."""
-    return compact_mask(idx < idx.shape[0], capacity)
+    """``(candidates (L,), count, bit)``: the flat entries ``i K + k`` of the real pairs of a
+    list ``idx`` (C, K), increasing, padded with C K, how many there are, and the int32
+    ``CANDIDATE_OVERFLOW`` bit if that is more than L (some were dropped), else 0."""
+    candidates, count = compact_mask(idx < idx.shape[0], capacity)
+    return candidates, count, jnp.where(count > capacity, ErrorCode.CANDIDATE_OVERFLOW, 0).astype(jnp.int32)
 
 
 def _build_wall_list(params, pstate: PairState, position, radius, alive) -> PairState:
@@ -247,8 +248,10 @@ def shrink_if_slack(pstate: PairState, n_live: int, *, multiplier: float = 1.5) 
     C, K = pstate.nbrs.idx.shape
     L, M = pstate.candidates.shape[0], pstate.active_slots.shape[0]
     n_live = max(int(n_live), 1)
+    # candidates are counted at builds only (a chunk may have none); the active pairs every
+    # step, so the last step's list is within max_active
     need_c = max(int(pstate.max_candidates), int(jnp.sum(pstate.candidates < C * K)))
-    need_a = max(int(pstate.max_active), int(jnp.sum(pstate.active_slots < L)))
+    need_a = int(pstate.max_active)
     new_l = max(math.ceil(multiplier * need_c), n_live, 1)
     new_m = min(max(math.ceil(multiplier * need_a), math.ceil(n_live / 4), 1), new_l)
     if not (2 * new_l <= L and 2 * new_m <= M):
@@ -345,14 +348,14 @@ def candidate_pairs(pstate: "PairState"):
     return jnp.where(real, f // K, C).astype(jnp.int32), jnp.where(real, idx.reshape(-1)[f], C)
 
 
-def pair_entries(pstate: "PairState", idx, position, bounding_radius, alive):
+def pair_entries(pstate: "PairState", position, bounding_radius, alive):
     """The candidate pairs the narrow phase evaluates: ``(i, j, entry, count)`` (E,) each.
 
     With an active-pair capacity (``pstate.active_slots``), only candidates whose bounding
     spheres overlap (the only ones that can touch) are kept, compacted to that static
     length and padded with i = j = C, entry = L; else all L candidates.  ``entry`` is the
     candidate's position in ``pstate.candidates``, which addresses the pair history
-    (``spring``, ``gap``: (L, ...)).  ``idx`` must be ``pstate.nbrs.idx``.
+    (``spring``, ``gap``: (L, ...)).
     """
     i, j = candidate_pairs(pstate)
     L = i.shape[0]
@@ -373,8 +376,7 @@ def broad_phase(cfg, params, state, geo, pstate: PairState) -> PairState:
     nbrs = nb.maybe_update(pstate.nbrs, state.position, geo.radius, state.alive)
 
     def rebuilt():
-        candidates, count = _candidate_list(nbrs.idx, pstate.candidates.shape[0])
-        bit = jnp.where(count > candidates.shape[0], ErrorCode.CANDIDATE_OVERFLOW, 0).astype(jnp.int32)
+        candidates, count, bit = _candidate_list(nbrs.idx, pstate.candidates.shape[0])
         spring, gap = move_history(pstate, nbrs.idx, candidates)
         new = dataclasses.replace(pstate, nbrs=dataclasses.replace(nbrs, error=nbrs.error | bit),
                                   candidates=candidates, max_candidates=jnp.maximum(pstate.max_candidates, count),
@@ -429,10 +431,10 @@ def _class_pairs(cfg, params, state, pstate: PairState):
     from jaxbreak.world.state import capacity_bucket
 
     shapes = params.shapes
-    sid = pad_row(state.shape_id)
+    sid = state.shape_id
     ci, cj = candidate_pairs(pstate)
-    over = _spheres_overlap(ci, cj, state.position, shapes.radius[state.shape_id], state.alive)
-    over = over & ~shapes.is_sphere[sid[ci]] & ~shapes.is_sphere[sid[cj]]
+    sphere = pad_row(shapes.is_sphere[sid])
+    over = _spheres_overlap(ci, cj, state.position, shapes.radius[sid], state.alive) & ~sphere[ci] & ~sphere[cj]
     if pstate.gap is not None:   # pairs whose separation is proven are not tested (step.pairs)
         over = over & (pstate.gap <= 0)
     sel = np.flatnonzero(np.asarray(over))
@@ -441,7 +443,6 @@ def _class_pairs(cfg, params, state, pstate: PairState):
     i = np.zeros(size, np.int32)
     j = np.zeros(size, np.int32)
     i[:n], j[:n] = np.asarray(ci)[sel], np.asarray(cj)[sel]
-    sid = state.shape_id
     sep, cls, facing = (np.asarray(x)[:n] for x in _pair_tests(
         shapes.features, shapes.pair_bucket, sid, quat.to_matrix(state.orientation), state.position,
         jnp.asarray(i), jnp.asarray(j), tuple(map(tuple, cfg.pair_buckets))))

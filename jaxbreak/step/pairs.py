@@ -82,7 +82,7 @@ def pair_stage(cfg, params, state, geo, pairs: PairState, forces: Forces, select
     nbrs, spring = pairs.nbrs, pairs.spring
     L = pairs.candidates.shape[0]
     with jax.named_scope("entries"):
-        i, j, entry, count = pair_entries(pairs, nbrs.idx, state.position, geo.radius, state.alive)
+        i, j, entry, count = pair_entries(pairs, state.position, geo.radius, state.alive)
     slots, max_active = pairs.active_slots, pairs.max_active
     if slots is not None:
         overflow = count > slots.shape[0]

@@ -140,8 +140,8 @@ def test_moved_springs_equal_brute_force_match(C, K, K_new):
     # the candidates come from the list as the step compacts them (contact_lists._candidate_list)
     from jaxbreak.broadphase.contact_lists import _candidate_list
 
-    cand, count = _candidate_list(jnp.asarray(new, jnp.int32), len(new_cand))
-    assert int(count) == np.count_nonzero(new < C)
+    cand, count, bit = _candidate_list(jnp.asarray(new, jnp.int32), len(new_cand))
+    assert int(count) == np.count_nonzero(new < C) and int(bit) == 0
     np.testing.assert_array_equal(np.asarray(cand), new_cand)
 
 

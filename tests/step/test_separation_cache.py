@@ -74,7 +74,7 @@ def test_skipped_pairs_never_overlap_in_a_colliding_cluster():
     @jax.jit
     def skipped(state, pairs):
         geo = particle_geometry(cfg, params, state)
-        i, j, entry, _ = pair_entries(pairs, pairs.nbrs.idx, state.position, geo.radius, state.alive)
+        i, j, entry, _ = pair_entries(pairs, state.position, geo.radius, state.alive)
         return i, j, (remaining_separation(pairs, state, geo, i, j, entry, cfg.dt) > 0) & (j < state.capacity)
 
     skipped_before, skip_counts, touching, late = set(), [], 0, 0
@@ -162,7 +162,7 @@ def test_a_new_particle_in_a_slot_forgets_its_gaps_and_sizing_counts_only_tested
     after = sum(pair_capacities_for(cfg, params, state1, pairs1, multiplier=1.0)[0])
     assert after < before, (after, before)
     geo = particle_geometry(cfg, params, state1)
-    i, j, entry, _ = pair_entries(pairs1, pairs1.nbrs.idx, state1.position, geo.radius, state1.alive)
+    i, j, entry, _ = pair_entries(pairs1, state1.position, geo.radius, state1.alive)
     remaining = np.asarray(remaining_separation(pairs1, state1, geo, i, j, entry, cfg.dt))
     live = np.asarray(j) < n
     assert (remaining[live] > 0).sum() > 10
