@@ -87,8 +87,7 @@ def main():
             extra = ""
             if method == "cell":
                 extra = (f" grid={cfg.grid_shape} cell={cfg.cell_size * 1e3:.1f}mm "
-                         f"R={cfg.reach} L={cfg.cell_capacity} "
-                         f"candidates/particle={(2 * cfg.reach + 1) ** 2 * cfg.cell_capacity}")
+                         f"R={cfg.reach} candidates/particle (stencil capacity) L={cfg.cell_capacity}")
             pairs = int(np.sum(np.asarray(nb.pair_mask(nbrs))))
             print(f"{name:38s} {method:5s} update {t_upd * 1e3:9.2f} ms   "
                   f"(allocate incl. compile {t_alloc:5.1f} s)  K={cfg.max_neighbors} "

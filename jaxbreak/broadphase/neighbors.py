@@ -27,14 +27,16 @@ Two construction methods (static option ``method``):
 * ``"cell"``: a uniform grid.  Particles are hashed to cells, sorted by cell id
   (x fastest), and for every particle the ``(2R+1)**2`` rows of ``2R+1`` consecutive
   cells around it are scanned.  Because the cells of one row are consecutive in the
-  sorted order, each row is one contiguous segment of the sorted particles, read with a
-  static length ``cell_capacity`` (the *segment* capacity: the most particles found in
-  ``2R+1`` consecutive cells along x; it plays the role of a per-cell capacity).  The
-  cell size ``a`` and reach ``R`` satisfy ``R * a >= 2 * r_max + skin`` (default
-  ``R = 1``, ``a = 2 r_max + skin``, slightly enlarged against rounding), so no pair can
-  be missed; small particles share cells, which makes ``cell_capacity`` grow with the
-  radius ratio (a finer ``cell_size`` with ``R > 1`` reduces the candidates).  Cost
-  ``O(C * (2R+1)**2 * cell_capacity)`` plus a sort.
+  sorted order, each row is one contiguous segment of the sorted particles; a particle's
+  (2R+1)**2 segments are laid end to end and read with one static length
+  ``cell_capacity`` (the *stencil* capacity: the most particles around one particle, all
+  its segments together), so a particle pays for the particles actually near it, not for
+  (2R+1)**2 times the fullest segment of the grid (in a heap of fragments beside a few
+  parents the two differ ~8x).  The cell size ``a`` and reach ``R`` satisfy
+  ``R * a >= 2 * r_max + skin`` (default ``R = 1``, ``a = 2 r_max + skin``, slightly
+  enlarged against rounding), so no pair can be missed; small particles share cells,
+  which makes ``cell_capacity`` grow with the radius ratio.  Cost
+  ``O(C * cell_capacity)`` plus a sort.
 * ``"dense"``: all ``C**2`` pairs, processed in row chunks.  Used automatically for
   ``C <= dense_threshold``; it is also the reference of the tests.
 
@@ -48,8 +50,8 @@ since the last good state.
 Error bits (``nbrs.error``, an ``int32`` scalar):
 
 * ``NEIGHBOR_OVERFLOW``: some row had more than ``K`` neighbours (entries were dropped);
-* ``CELL_OVERFLOW``: a grid segment held more than ``cell_capacity`` particles
-  (candidates were dropped);
+* ``CELL_OVERFLOW``: the stencil of a particle held more than ``cell_capacity``
+  particles (candidates were dropped);
 * ``RADIUS_OVERFLOW``: an alive particle's radius is too large for the grid
   (``2 r_max + skin > R * a``), so pairs may have been missed;
 * ``INVALID_INPUT``: an alive particle had a non-finite position or a non-finite or
@@ -177,7 +179,7 @@ class NeighborConfig:
     skin: float
     row_chunk: int  # rows processed per chunk (== capacity: no chunking)
     # --- cell grid (method == "cell"; placeholders for "dense") ---
-    cell_capacity: int  # L, particles per row segment of 2*reach+1 cells
+    cell_capacity: int  # L, particles in one row's stencil ((2R+1)**2 segments of 2R+1 cells)
     cell_size: float
     reach: int  # R
     grid_lower: tuple
@@ -431,34 +433,52 @@ def _owns(i, j):
     return (j > i) == ((i + j) % 2 == 0)
 
 
+def _stencil_slots(cfg: NeighborConfig, cell_i, start):
+    """The sorted-order positions of the particles in the stencil of a cell, packed:
+    ``(slots, valid, total)``, ``slots`` and ``valid`` (L,) with L = ``cell_capacity``.
+
+    The (2R+1)**2 segments are laid end to end (in stencil order, each in sorted order),
+    so a row pays for the particles actually around it, not for (2R+1)**2 times the
+    fullest segment of the grid: in a heap of fragments next to a few parents the grid's
+    cell is set by the parents and the fullest segment is ~9x the mean row's.  ``total``
+    is the stencil's particle count; ``total > L`` means candidates were dropped.
+    """
+    a, b = _segments(cfg, cell_i, start)
+    end = jnp.cumsum(b - a)                                  # (S,) segment ends in the row
+    o = jnp.arange(cfg.cell_capacity, dtype=jnp.int32)
+    # the segment of each offset: S compares per offset beat a binary search (XLA CPU)
+    seg = jnp.sum((o[:, None] >= end[None, :]).astype(jnp.int32), axis=1)
+    shift = a - (end - (b - a))                              # sorted position - offset, per segment
+    slots = o + pad_row(shift)[seg]
+    return slots, o < end[-1], end[-1]
+
+
 def _build_cell(cfg: NeighborConfig, pos, rad, live, count_only=False):
     c = cfg.capacity
     k = cfg.max_neighbors
-    seg = cfg.cell_capacity
     cell, order, start, err = _cell_grid(cfg, pos, rad, live)
     # one (C, 4) table in sorted order: a single gather per candidate
     packed = jnp.concatenate([pos, rad[:, None]], axis=1)[order]
-    offs = jnp.arange(seg, dtype=jnp.int32)
 
     def row(i):
-        a, b = _segments(cfg, cell[i], start)
-        s = a[:, None] + offs[None, :]
-        valid = (s < b[:, None]).reshape(-1)
-        s = jnp.minimum(s, c - 1).reshape(-1)
+        s, valid, total = _stencil_slots(cfg, cell[i], start)
+        s = jnp.minimum(s, c - 1)
         j = order[s]
         q = packed[s]
         m = valid & live[i] & (j != i) & _pair_test(pos[i], q[:, :3], rad[i], q[:, 3], cfg.skin)
         if cfg.half:
             m = m & _owns(i, j)
-        seg_over = live[i] & jnp.any((b - a) > seg)
-        return j, m, seg_over
+        seg_over = live[i] & (total > cfg.cell_capacity)
+        return s, m, seg_over
 
     def finish(out):
-        j, m, seg_over = out
+        s, m, seg_over = out
         if count_only:
             return jnp.sum(m.astype(jnp.int32), axis=1)
-        idx, n = _compact(j, m, k, c)
-        return idx, n, seg_over
+        # compact the sorted positions, then look the partners up on the (B, K) result:
+        # the (B, L) candidates are not materialised for the scatter
+        found, n = _compact(s, m, k, c)
+        return jnp.where(found < c, pad_row(order)[found], c), n, seg_over
 
     if count_only:
         return _map_rows(cfg, row, finish, c, live)
@@ -672,7 +692,7 @@ def _max_segment(cfg: NeighborConfig, positions, radii, alive):
     pos, rad, live, _ = _sanitize(positions, radii, alive)
     cell, _, start, _ = _cell_grid(cfg, pos, rad, live)
     a, b = jax.vmap(lambda ci: _segments(cfg, ci, start))(cell)
-    return jnp.max(jnp.where(live[:, None], b - a, 0))
+    return jnp.max(jnp.where(live, jnp.sum(b - a, axis=1), 0))   # the fullest stencil
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -697,7 +717,7 @@ def _max_segment_and_count(cfg: NeighborConfig, positions, radii, alive):
 
 def config_with_capacity(cfg: NeighborConfig, capacity: int) -> NeighborConfig:
     """``cfg`` for ``capacity`` slots (everything else kept; the row chunk re-bounded)."""
-    per_row = capacity if cfg.method == "dense" else (2 * cfg.reach + 1) ** 2 * cfg.cell_capacity
+    per_row = capacity if cfg.method == "dense" else cfg.cell_capacity
     row_chunk = max(1, min(capacity, _CHUNK_ELEMENTS // max(per_row, 1)))
     return dataclasses.replace(cfg, capacity=int(capacity), row_chunk=row_chunk)
 
@@ -728,8 +748,7 @@ def allocate(
       positions, radii, alive: ``(C, 3)`` float, ``(C,)`` float, ``(C,)`` bool.  numpy
         or jax arrays; the dtype of ``positions`` is the list's dtype (radii are cast).
       skin: Verlet skin (>= 0, same length unit as the positions).
-      capacity_multiplier: measured maxima (neighbours per row, particles per grid
-        segment) are multiplied by this to leave room for rearrangement (> 0; values
+      capacity_multiplier: measured maxima (neighbours per row, particles in a stencil) are multiplied by this to leave room for rearrangement (> 0; values
         below 1 make the first list overflow, which is only useful for testing).
       half: build the half list (each pair once, in its :func:`owner_row`) instead of the full one.
       box_lower, box_upper: optional ``(3,)`` bounds of the domain; the grid covers this
@@ -827,8 +846,7 @@ def allocate(
             if (prev is not None and prev.method == "cell" and prev.cell_size == a
                     and prev.reach == reach):
                 cell_capacity = max(cell_capacity, prev.cell_capacity)
-        stencil_rows = (2 * reach + 1) ** 2
-        per_row = stencil_rows * cell_capacity
+        per_row = cell_capacity
     else:
         cell_capacity = 1
         per_row = c

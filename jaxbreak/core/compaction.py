@@ -47,7 +47,12 @@ def row_prefix_sum(counts):
     R, P = counts.shape
     if P >= 2**24:
         return jnp.cumsum(counts, axis=1, dtype=jnp.int32)
-    b = min(_PREFIX_BLOCK, P)
+    # a row costs ~b + P/b products per entry: small blocks while the block table stays
+    # small (a neighbour-list row of a few thousand candidates: 16, ~15 % faster than 128)
+    b = 16
+    while b < _PREFIX_BLOCK and -(-P // b) > 256:
+        b *= 2
+    b = min(b, P)
     nb = -(-P // b)
     x = jnp.pad(counts, ((0, 0), (0, nb * b - P))).astype(jnp.float32).reshape(R, nb, b)
     hi = jax.lax.Precision.HIGHEST

@@ -29,7 +29,7 @@ class ErrorCode(enum.IntFlag):
     ESCAPED = 8                # a particle left the scene's domain box
     WALL_OVERFLOW = 16         # more particle-plane entries in reach than the per-step wall capacity
     NEIGHBOR_OVERFLOW = 32     # neighbour-list width K exceeded
-    CELL_OVERFLOW = 64         # cell segment capacity exceeded
+    CELL_OVERFLOW = 64         # cell stencil capacity exceeded
     RADIUS_OVERFLOW = 128      # a radius too large for the grid's cell size
     INVALID_INPUT = 256        # non-finite position or invalid radius of an alive particle (list build)
     OUTSIDE_GRID = 512         # a particle outside the grid box (clamped; warning)
@@ -48,7 +48,7 @@ _TEXT = {
     ErrorCode.ESCAPED: "a particle left the domain box",
     ErrorCode.WALL_OVERFLOW: "more particle-plane entries in reach than the wall-contact capacity",
     ErrorCode.NEIGHBOR_OVERFLOW: "neighbour capacity K exceeded",
-    ErrorCode.CELL_OVERFLOW: "cell segment capacity exceeded",
+    ErrorCode.CELL_OVERFLOW: "cell stencil capacity exceeded (too many particles around one)",
     ErrorCode.RADIUS_OVERFLOW: "radius too large for the grid cell size",
     ErrorCode.INVALID_INPUT: "non-finite position or invalid radius of an alive particle",
     ErrorCode.OUTSIDE_GRID: "particle outside the grid box (clamped, warning only)",

@@ -140,6 +140,28 @@ def test_cell_equals_dense_and_wide_stencil(dtype):
         assert list_pairs(n) == ref
 
 
+def test_stencil_capacity_is_the_fullest_neighbourhood_of_a_heap():
+    """A heap of 6 mm fragments beside two 50 mm parents (the grid's cell is set by the
+    parents): the cell list equals the brute force, and its per-particle read length is the
+    most particles around one particle, bounded by independent counts (a particle's
+    3 x 3 x 3 cells hold every particle within a cell in each axis and none beyond two),
+    not 9 x the fullest row of cells."""
+    rng = np.random.default_rng(5)
+    heap = rng.uniform(0.0, 1.0, (700, 3)) * np.array([0.8, 0.08, 0.04])   # a long, flat heap
+    pos = np.concatenate([heap, [[0.5, 0.5, 0.5], [0.6, 0.5, 0.5]]])
+    rad = np.concatenate([rng.uniform(0.005, 0.006, 700), [0.05, 0.05]])
+    alive = np.ones(len(pos), bool)
+    n = nb.allocate(pos, rad, alive, skin=SKIN, method="cell", half=True)
+    assert not bool(nb.did_overflow(n))
+    assert_matches(n, pos, rad, alive, SKIN)
+    a, mult = n.config.cell_size, n.config.capacity_multiplier
+    cheb = np.max(np.abs(pos[:, None] - pos[None]), axis=-1)
+    within_one, within_two = (cheb < a).sum(1).max(), (cheb < 2 * a).sum(1).max()
+    L = n.config.cell_capacity
+    assert np.ceil(mult * within_one) <= L <= np.ceil(mult * within_two)
+    assert L < 0.6 * len(pos)   # no particle reads the whole heap
+
+
 @pytest.mark.parametrize("method", ["cell", "dense"])
 def test_rows_evaluated_live_first_give_the_whole_list(method):
     """Builds in row chunks evaluate only the chunks holding live rows (a breaking charge's
