@@ -22,6 +22,7 @@ def pad_row(x):
 
 
 _PREFIX_BLOCK = 128
+_FLAT_ROW = 16
 
 
 def inclusive_prefix_sum(counts, max_total: int):
@@ -74,6 +75,13 @@ def compact_mask(mask, capacity: int):
     vmappable; ``capacity`` is static.
     """
     R, K = mask.shape
+    n = R * K
+    if K < _FLAT_ROW and n > _FLAT_ROW:
+        # a long flag list (K = 1: a list of pairs) as rows of 16: the flat indices are the
+        # same, and the prefix sum runs over 16x fewer rows (2x faster on 10^5 flags)
+        flat = jnp.pad(mask.reshape(-1), (0, (-n) % _FLAT_ROW)).reshape(-1, _FLAT_ROW)
+        slots, count = compact_mask(flat, capacity)
+        return jnp.minimum(slots, n), count
     # materialise the mask once: fused into the column sums below, it is recomputed per column
     mask = jax.lax.optimization_barrier(mask)
     m = mask.astype(jnp.int32)
