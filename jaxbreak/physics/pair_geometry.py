@@ -212,27 +212,31 @@ def bucketed_face_sat(cfg, params, state, geo, i, j, evaluate, *, separation: bo
     sat_capacity = cfg.sat_capacity or (None,) * len(cfg.pair_buckets)
     for b, ((nv, nf), capacity, narrow) in enumerate(zip(cfg.pair_buckets, cfg.pair_capacity, sat_capacity)):
         with jax.named_scope(f"pair_class{b}"):   # profiles name each class's cost
-            sel, count = compact_mask((ok & (cls == b))[:, None], capacity)            # indices into pick
-            sel = jnp.where(sel < E, at[jnp.minimum(sel, E - 1)], E)                   # indices into E
-            overflow = overflow | bit(count > capacity, ErrorCode.PAIR_BUCKET_OVERFLOW)
+            with jax.named_scope("select"):
+                sel, count = compact_mask((ok & (cls == b))[:, None], capacity)            # indices into pick
+                sel = jnp.where(sel < E, at[jnp.minimum(sel, E - 1)], E)                   # indices into E
+                overflow = overflow | bit(count > capacity, ErrorCode.PAIR_BUCKET_OVERFLOW)
             if narrow is not None:   # the facing faces first: the full SAT only where they do not separate
-                facing_gap = map_filled(lambda e: facing_faces_gap(
-                    feats, sid[i[e]], sid[j[e]], rot[i[e]], rot[j[e]], pos[i[e]], pos[j[e]], nv),
-                    jnp.minimum(sel, E - 1), count, PAIR_CHUNK)
+                with jax.named_scope("facing"):
+                    facing_gap = map_filled(lambda e: facing_faces_gap(
+                        feats, sid[i[e]], sid[j[e]], rot[i[e]], rot[j[e]], pos[i[e]], pos[j[e]], nv),
+                        jnp.minimum(sel, E - 1), count, PAIR_CHUNK)
+                    if separation:
+                        gap = gap.at[sel].max(jnp.maximum(facing_gap, 0), mode="drop")
+                    keep = (sel < E) & ~(facing_gap > 0)
+                    sub, count = compact_mask(keep[:, None], narrow)                      # indices into sel
+                    overflow = overflow | bit(count > narrow, ErrorCode.SAT_OVERFLOW)
+                    sel = jnp.where(sub < capacity, sel[jnp.minimum(sub, capacity - 1)], E)
+            with jax.named_scope("sat"):
+                side = lambda k: fast_features(feats, sid[k], rot[k], pos[k], nv, nf)
+                d, n, p = map_filled(lambda e: jax.vmap(face_sat_contact)(side(pad_row(i)[e]), side(pad_row(j)[e])),
+                                     sel, count, PAIR_CHUNK)
+            with jax.named_scope("store"):
+                depth = depth.at[sel].set(d, mode="drop")
+                normal = normal.at[sel].set(n, mode="drop")
+                point = point.at[sel].set(p, mode="drop")
                 if separation:
-                    gap = gap.at[sel].max(jnp.maximum(facing_gap, 0), mode="drop")
-                keep = (sel < E) & ~(facing_gap > 0)
-                sub, count = compact_mask(keep[:, None], narrow)                      # indices into sel
-                overflow = overflow | bit(count > narrow, ErrorCode.SAT_OVERFLOW)
-                sel = jnp.where(sub < capacity, sel[jnp.minimum(sub, capacity - 1)], E)
-            side = lambda k: fast_features(feats, sid[k], rot[k], pos[k], nv, nf)
-            d, n, p = map_filled(lambda e: jax.vmap(face_sat_contact)(side(pad_row(i)[e]), side(pad_row(j)[e])),
-                                 sel, count, PAIR_CHUNK)
-            depth = depth.at[sel].set(d, mode="drop")
-            normal = normal.at[sel].set(n, mode="drop")
-            point = point.at[sel].set(p, mode="drop")
-            if separation:
-                gap = gap.at[sel].max(jnp.maximum(-d, 0), mode="drop")
+                    gap = gap.at[sel].max(jnp.maximum(-d, 0), mode="drop")
     if separation:
         return depth, normal, point, overflow, gap
     return depth, normal, point, overflow

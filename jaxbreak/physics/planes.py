@@ -70,6 +70,13 @@ def plane_entries(walls, position, bounding_radius, alive, capacity: int | None)
     return particle, flat % P, flat, count
 
 
+def _weighted_sum(w, points):
+    """(E, 3): the sums over V of ``w`` (E, V) times ``points`` (E, V, 3), per component
+    over the last axis: XLA CPU's reduction over the middle axis of (E, V, 3) took 2 ms a
+    step for 786 entries of 98 vertices."""
+    return jnp.stack([jnp.sum(w * points[..., k], axis=-1) for k in range(3)], axis=-1)
+
+
 def _infinite_plane_contacts(walls, plane, position, radius, is_sphere, vertices, n_vertices):
     """:func:`plane_contacts` of scenes whose planes are all unbounded (static
     ``walls.bounded`` False): no bounds, edges or seams to evaluate."""
@@ -92,7 +99,7 @@ def _infinite_plane_contacts(walls, plane, position, radius, is_sphere, vertices
     w = jnp.where(has[:, None], w, jnp.where(pen == poly_depth[:, None], 1.0, 0.0).astype(w.dtype))
     wsum = jnp.sum(w, axis=-1)
     proj = vertices + finite_pen[..., None] * n[:, None, :]          # on the plane
-    poly_point = jnp.sum(w[..., None] * proj, axis=1) / wsum[:, None]
+    poly_point = _weighted_sum(w, proj) / wsum[:, None]
     return (jnp.where(is_sphere, sphere_depth, poly_depth), n,
             jnp.where(is_sphere[:, None], sphere_point, poly_point))
 
@@ -167,7 +174,7 @@ def plane_contacts(walls, plane, position, radius, is_sphere, vertices=None, n_v
         # deepest vertex when nothing penetrates (only used for masking anyway)
         w = jnp.where(has[:, None], w, jnp.where(pen == poly_depth[:, None], 1.0, 0.0).astype(w.dtype))
         wsum = jnp.sum(w, axis=-1)
-        poly_point = jnp.sum(w[..., None] * proj, axis=1) / jnp.where(wsum > 0, wsum, 1)[:, None]
+        poly_point = _weighted_sum(w, proj) / jnp.where(wsum > 0, wsum, 1)[:, None]
         poly_depth = jnp.where(jnp.isfinite(poly_depth), poly_depth, -1)
         rel_p = poly_point - c
         _, _, seam_p = beyond(_dot3(rel_p, u), _dot3(rel_p, v))

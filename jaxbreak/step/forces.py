@@ -7,7 +7,6 @@ import jax
 import jax.numpy as jnp
 
 from jaxbreak.core import quaternion as quat
-from jaxbreak.physics.planes import world_vertices
 
 __all__ = ["Forces", "ParticleGeometry", "particle_geometry"]
 
@@ -44,14 +43,12 @@ class ParticleGeometry:
     rotation: jax.Array | None  # (C, 3, 3) body -> world; None when the scene has no polyhedra
     radius: jax.Array           # (C,) sphere or circumscribed radius [m]
     is_sphere: jax.Array        # (C,) bool
-    vertices: jax.Array | None  # (C, V, 3) world [m]; None when the scene has no polyhedra
 
 
 def particle_geometry(cfg, params, state) -> ParticleGeometry:
+    """Rotations, bounding radii and sphere flags of all C slots.  World vertices are not
+    made here: the plane stage transforms those of its entries (a few per cent of the
+    slots in a heap), the pair stage those of its size classes."""
     shapes = params.shapes
-    rot = verts = None
-    if cfg.has_polyhedra:
-        rot = quat.to_matrix(state.orientation)
-        if cfg.vertex_buckets is None:   # (with buckets the plane stage transforms its entries only)
-            verts = world_vertices(state.position, rot, shapes.vertices[state.shape_id])
-    return ParticleGeometry(rot, shapes.radius[state.shape_id], shapes.is_sphere[state.shape_id], verts)
+    rot = quat.to_matrix(state.orientation) if cfg.has_polyhedra else None
+    return ParticleGeometry(rot, shapes.radius[state.shape_id], shapes.is_sphere[state.shape_id])

@@ -8,7 +8,7 @@ from jaxbreak.core import quaternion as quat
 from jaxbreak.core.compaction import compact_mask, pad_row
 from jaxbreak.core.errors import ErrorCode
 from jaxbreak.physics.meshes import mesh_contacts
-from jaxbreak.physics.planes import plane_contacts, plane_entries, plane_reach
+from jaxbreak.physics.planes import plane_contacts, plane_entries, plane_reach, world_vertices
 from jaxbreak.physics.response import Body, accumulate, respond
 from jaxbreak.step import contacts as rec
 from jaxbreak.step.forces import Forces
@@ -115,9 +115,13 @@ def plane_stage(cfg, params, state, geo, wall_list=None, select=None):
         if cfg.wall_capacity is not None:
             errors = errors | jnp.where(count > cfg.wall_capacity, ErrorCode.WALL_OVERFLOW, 0).astype(jnp.int32)
     verts = n_verts = None
-    if geo.vertices is not None:
-        verts = pad_row(geo.vertices)[part]
-        n_verts = params.shapes.n_vertices[pad_row(state.shape_id)[part]]
+    if cfg.has_polyhedra:
+        shapes, sid = params.shapes, pad_row(state.shape_id)[part]
+        if wall_list is None and cfg.wall_capacity is None:   # all C x P entries: per particle
+            verts = pad_row(world_vertices(state.position, geo.rotation, shapes.vertices[state.shape_id]))[part]
+        else:   # the listed entries only (a few per cent of the slots in a heap)
+            verts = world_vertices(pad_row(state.position)[part], pad_row(geo.rotation)[part], shapes.vertices[sid])
+        n_verts = shapes.n_vertices[sid]
     r, vn = _plane_entries_response(cfg, params, state, geo, part, plane, flat, verts, n_verts)
     out = accumulate(part, r.force, r.torque_b, r.normal_force, r.touching, C)
     # entries not evaluated cannot touch: their springs are dropped (zero)
