@@ -12,13 +12,22 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["pad_row", "compact_mask", "scatter_rows", "inclusive_prefix_sum", "row_prefix_sum", "map_filled"]
+__all__ = ["pad_row", "take_or_zero", "compact_mask", "scatter_rows", "inclusive_prefix_sum", "row_prefix_sum", "map_filled"]
 
 
 def pad_row(x):
     """``x`` with one dummy row appended, so that the sentinel index (the length) is a
     valid gather for lists padded with it."""
     return jnp.concatenate([x, x[:1]], 0)
+
+
+def take_or_zero(x, index):
+    """``x[index]`` for a padded list ``index`` whose sentinel is ``len(x)``: zero there.
+    For long per-pair arrays (the (L, 3) springs): :func:`pad_row` would copy all of ``x``
+    every step to gather a few per cent of it."""
+    n = x.shape[0]
+    got = x[jnp.minimum(index, n - 1)]
+    return jnp.where((index < n).reshape(index.shape + (1,) * (x.ndim - 1)), got, jnp.zeros((), x.dtype))
 
 
 _PREFIX_BLOCK = 128

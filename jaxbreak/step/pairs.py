@@ -27,7 +27,7 @@ import jax.numpy as jnp
 
 from jaxbreak.broadphase.contact_lists import PairState, pair_entries
 from jaxbreak.core import quaternion as quat
-from jaxbreak.core.compaction import compact_mask, pad_row
+from jaxbreak.core.compaction import compact_mask, pad_row, take_or_zero
 from jaxbreak.core.errors import ErrorCode
 from jaxbreak.physics.pair_geometry import pair_contacts
 from jaxbreak.physics.response import Body, accumulate, respond
@@ -35,7 +35,7 @@ from jaxbreak.step.contacts import pair_contacts_of
 from jaxbreak.step.forces import Forces
 from jaxbreak.step.walls import sphere_contact_point
 
-__all__ = ["pair_stage", "remaining_separation", "rounding_scale"]
+__all__ = ["pair_stage", "remaining_separation", "rounding_scale", "touching_bound"]
 
 _SQRT3 = 3 ** 0.5
 
@@ -59,7 +59,7 @@ def remaining_separation(pairs: PairState, state, geo, i, j, entry, dt, scale=No
     gaps were stored (a new particle) count as unknown (0).  ``scale``: the pairs'
     :func:`rounding_scale`, if the caller has it."""
     take = lambda x, k: pad_row(x)[k]
-    gap = pad_row(pairs.gap)[entry]
+    gap = take_or_zero(pairs.gap, entry)
     new = jnp.any(state.key != pairs.seen_key, axis=1)
     gap = jnp.where(take(new, i) | take(new, j), 0, gap)
     if scale is None:
@@ -71,6 +71,16 @@ def remaining_separation(pairs: PairState, state, geo, i, j, entry, dt, scale=No
     eps = jnp.finfo(gap.dtype).eps
     moved = (_norm(take(state.velocity, j) - take(state.velocity, i)) + 1.05 * _SQRT3 * spin) * dt + 4 * eps * scale
     return gap - moved
+
+
+def touching_bound(cfg) -> int | None:
+    """The most pair entries that can touch in a step, from the size classes' static list
+    lengths (only their face SATs report a depth > 0: the full-SAT lists with the
+    facing-face test, else the class lists); None when spheres or one padded table are
+    evaluated too."""
+    if not cfg.bucketed_pairs or cfg.has_spheres:
+        return None
+    return int(sum(cfg.sat_capacity if cfg.sat_capacity else cfg.pair_capacity))
 
 
 def pair_stage(cfg, params, state, geo, pairs: PairState, forces: Forces, select=None):
@@ -107,7 +117,6 @@ def pair_stage(cfg, params, state, geo, pairs: PairState, forces: Forces, select
         state = state.replace(errors=state.errors | class_overflow)
     take = lambda x, k: pad_row(x)[k]
     E = i.shape[0]
-    springs_in = pad_row(spring)
 
     def contacts(e):
         """Responses of the entries ``e`` (indices into the E entries; E: none), their sums per
@@ -127,7 +136,7 @@ def pair_stage(cfg, params, state, geo, pairs: PairState, forces: Forces, select
         r_i, r_j = take(geo.radius, ii), take(geo.radius, jj)
         body = lambda q: Body(take(state.position, q), take(state.velocity, q), take(state.angular_velocity, q))
         r = respond(cfg.law, params.pairs, mat_i, mat_j, dep, nrm, pt, body(ii), body(jj), m_i * m_j / (m_i + m_j),
-                    r_i * r_j / (r_i + r_j), springs_in[fl], cfg.dt)
+                    r_i * r_j / (r_i + r_j), take_or_zero(spring, fl), cfg.dt)
         # one scatter for both partners: B (j) gets +F, A (i) gets -F, each with its lever arm
         sums = accumulate(jnp.concatenate([jj, ii]), jnp.concatenate([r.force, -r.force]),
                           jnp.concatenate([r.torque_b, r.torque_a]), jnp.concatenate([r.normal_force, r.normal_force]),
@@ -140,7 +149,13 @@ def pair_stage(cfg, params, state, geo, pairs: PairState, forces: Forces, select
         # only touching entries carry a force: respond on those (a few per cent of the
         # candidates in a breaking charge), on a list of E/8; a step with more takes all E
         short = max(E // 8, 64)
-        if select is None and short < E:
+        bound = touching_bound(cfg)
+        if select is None and bound is not None and bound <= short:
+            # only pairs of the size classes' full-SAT lists can touch: a list that long
+            # always holds them (no fallback)
+            touch, _ = compact_mask((depth > 0)[:, None], bound)
+            out, spring = contacts(touch)[:2]
+        elif select is None and short < E:
             touch, n_touch = compact_mask((depth > 0)[:, None], short)
             out, spring = jax.lax.cond(n_touch <= short, lambda: contacts(touch)[:2],
                                        lambda: contacts(jnp.arange(E, dtype=jnp.int32))[:2])
