@@ -32,7 +32,7 @@ Two construction methods (static option ``method``):
   ``cell_capacity`` (the *stencil* capacity: the most particles around one particle, all
   its segments together), so a particle pays for the particles actually near it, not for
   (2R+1)**2 times the fullest segment of the grid (in a heap of fragments beside a few
-  parents the two differ ~8x).  The cell size ``a`` and reach ``R`` satisfy
+  parents the two differ ~6x).  The cell size ``a`` and reach ``R`` satisfy
   ``R * a >= 2 * r_max + skin`` (default ``R = 1``, ``a = 2 r_max + skin``, slightly
   enlarged against rounding), so no pair can be missed; small particles share cells,
   which makes ``cell_capacity`` grow with the radius ratio.  Cost
@@ -440,8 +440,10 @@ def _stencil_slots(cfg: NeighborConfig, cell_i, start):
     The (2R+1)**2 segments are laid end to end (in stencil order, each in sorted order),
     so a row pays for the particles actually around it, not for (2R+1)**2 times the
     fullest segment of the grid: in a heap of fragments next to a few parents the grid's
-    cell is set by the parents and the fullest segment is ~9x the mean row's.  ``total``
-    is the stencil's particle count; ``total > L`` means candidates were dropped.
+    cell is set by the parents (on the 160-particle charge after breakage 9 x the fullest
+    segment, 592, is 5.7x the mean stencil, 934; with the capacity margin a row read 7 992
+    slots before, 3 216 now).  ``total`` is the
+    stencil's particle count; ``total > L`` means candidates were dropped.
     """
     a, b = _segments(cfg, cell_i, start)
     end = jnp.cumsum(b - a)                                  # (S,) segment ends in the row
