@@ -147,7 +147,8 @@ def pair_stage(cfg, params, state, geo, pairs: PairState, forces: Forces, select
 
     with jax.named_scope("respond"):
         # only touching entries carry a force: respond on those (a few per cent of the
-        # candidates in a breaking charge), on a list of E/8; a step with more takes all E
+        # candidates in a breaking charge), on a list as long as the full-SAT lists (only
+        # their pairs can touch), else on E/8 with all E for a step with more
         short = max(E // 8, 64)
         bound = touching_bound(cfg)
         if select is None and bound is not None and bound <= short:
