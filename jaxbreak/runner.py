@@ -21,7 +21,8 @@ import jax
 import numpy as np
 
 from jaxbreak.broadphase.contact_lists import (allocate_pairs, chunk_start, overflowed, pair_capacities_for,
-                                              reallocate_pairs, resize_pairs, shrink_if_slack, wall_capacity_for)
+                                              reallocate_pairs, resize_pairs, shrink_classes, shrink_if_slack,
+                                              wall_capacity_for)
 from jaxbreak.core.devices import batch_compiler_options, batch_sharding, check_devices
 from jaxbreak.core.errors import LIST_OVERFLOW, NONFINITE, RETRYABLE, ErrorCode, describe_errors
 from jaxbreak.core.progress import Progress, note
@@ -32,7 +33,8 @@ from jaxbreak.step import make_step
 from jaxbreak.world.scene import Scene, SceneParams, StepConfig
 from jaxbreak.world.state import ParticleState, capacity_bucket, live_extent, resize_state
 
-__all__ = ["simulate", "run_steps", "SimulationResult", "SimulationError", "MAX_CAPACITY", "chunk_lengths"]
+__all__ = ["simulate", "run_steps", "SimulationResult", "SimulationError", "MAX_CAPACITY", "chunk_lengths",
+           "whole_chunks"]
 
 
 class SimulationError(RuntimeError):
@@ -137,6 +139,10 @@ def _executable(cfg, n, record, batched, args, timings):
     return exe
 
 
+#: Most times a run cuts its pair lists and size classes after a burst (each cut is a
+#: compile; a list that fills again is grown as after any overflow).
+_MAX_SHRINKS = 4
+
 #: Default limit of the number of slots a growing breakage scene may reach.
 MAX_CAPACITY = 1 << 22
 
@@ -226,7 +232,8 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
       max_neighbors: initial neighbour-list width K (default: measured on ``state``); the
         runner doubles it and re-runs the chunk whenever the list overflows.
       wall_capacity: length of the list of particle-plane entries in reach ("auto", an int,
-        or None: evaluate all C x P).  With particle contacts the list is re-selected at
+        a tuple of one int per vertex bucket (``StepConfig.vertex_buckets``; scenes without
+        particle contacts), or None: evaluate all C x P).  With particle contacts the list is re-selected at
         each neighbour-list build (entries within reach + skin/2, see
         :func:`jaxbreak.broadphase.contact_lists.allocate_pairs`), else every step
         (:func:`~jaxbreak.broadphase.contact_lists.wall_capacity_for`).
@@ -292,6 +299,7 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
     def auto_wall_capacity(state):
         """max(N/8, 1.5 x entries near a plane) over the replicates, in a size bucket
         (fewer distinct compiled steps); one per vertex bucket when the scene has them."""
+        state = jax.tree_util.tree_map(np.asarray, state)   # host slices: no eager compiles
         states = [state] if not batched else [jax.tree_util.tree_map(lambda x: x[r], state)
                                               for r in range(state.position.shape[0])]
         caps = [[wall_capacity_for(cfg, params, s, bucket=b) for s in states] for b in buckets]
@@ -300,7 +308,14 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
         caps = tuple(capacity_bucket(max(c), minimum=8) for c in caps)
         return caps if cfg.vertex_buckets is not None else caps[0]
 
-    wall_capacity = resolve_capacity(wall_capacity, "wall_capacity", lambda: auto_wall_capacity(state))
+    if isinstance(wall_capacity, tuple):   # one per vertex bucket (a scene's own estimate)
+        if cfg.vertex_buckets is None or len(wall_capacity) != len(cfg.vertex_buckets) or not all(
+                isinstance(c, (int, np.integer)) and not isinstance(c, bool) and c >= 1 for c in wall_capacity):
+            raise ValueError(f"wall_capacity as a tuple must hold one positive integer per vertex bucket "
+                             f"({0 if cfg.vertex_buckets is None else len(cfg.vertex_buckets)}), got {wall_capacity!r}")
+        wall_capacity = tuple(int(c) for c in wall_capacity)
+    else:
+        wall_capacity = resolve_capacity(wall_capacity, "wall_capacity", lambda: auto_wall_capacity(state))
     if cfg.n_planes and wall_capacity is not None:
         if cfg.vertex_buckets is not None and not isinstance(wall_capacity, tuple):
             wall_capacity = (wall_capacity,) * len(cfg.vertex_buckets)
@@ -360,7 +375,7 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
 
     t_start = time.perf_counter()
     retried_nonfinite = False     # this chunk was re-run after a non-finite state with a capacity overflow
-    shrunk = False                # the pair lists were cut once after a burst (shrink_if_slack)
+    shrinks = 0                   # times the pair lists / size classes were cut after a burst
     seen = {"max_active": 0, "max_candidates": 0, "max_wall": 0}   # the run's maxima (the lists count per chunk)
     while done < n_steps:
         n = min(chunk_steps if frame_every is None else interval[starts.index(done % frame_every)], n_steps - done)
@@ -451,15 +466,21 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
                 pairs = resize_pairs(pairs, grown, cfg.n_planes)
             reallocations += 1
             continue
+        live_before = int(np.sum(np.asarray(state.alive)))
         state, pairs = new_state, new_pairs
         retried_nonfinite = False
         if pairs is not None:
             seen = {k: max(v, int(getattr(pairs, k))) for k, v in seen.items() if getattr(pairs, k) is not None}
-            if not shrunk and done + n < n_steps:
+            n_live = int(np.sum(np.asarray(state.alive)))
+            if shrinks < _MAX_SHRINKS and done + n < n_steps and n_live <= 1.01 * live_before:
                 # after a burst (fragments flying apart) every step pays for the burst's lists
-                smaller = shrink_if_slack(pairs, int(np.sum(np.asarray(state.alive))))
-                if smaller is not None:
-                    pairs, shrunk = smaller, True
+                # and size classes: those at most half used are cut (one compile for all); not
+                # while breakage still adds particles (the lists were sized for what follows)
+                smaller, classes = shrink_if_slack(pairs, n_live), shrink_classes(cfg, pairs, n_live)
+                if smaller is not None or classes is not None:
+                    pairs = smaller if smaller is not None else pairs
+                    cfg = classes if classes is not None else cfg
+                    shrinks += 1
         errors = _bits(state.errors)
         records.append(jax.tree_util.tree_map(np.asarray, rec))
         done += n
@@ -496,6 +517,23 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
     if output is not None:
         write_result(output, result, summary=summary or {}, scene=scene)
     return result
+
+
+def whole_chunks(n_steps: int, chunk_steps: int) -> tuple[int, int]:
+    """(steps, chunk): ``n_steps`` rounded up to ``m = ceil(n_steps / chunk_steps)`` equal
+    chunks of ``ceil(n_steps / m)`` steps (at most ``chunk_steps``; fewer than m steps
+    added), so that a scene compiles one chunk length, not a second for the remainder.
+
+    >>> whole_chunks(29563, 1000)
+    (29580, 986)
+    """
+    if int(n_steps) != n_steps or n_steps < 1:
+        raise ValueError(f"n_steps must be a positive integer, got {n_steps!r}")
+    if int(chunk_steps) != chunk_steps or chunk_steps < 1:
+        raise ValueError(f"chunk_steps must be a positive integer, got {chunk_steps!r}")
+    m = -(-int(n_steps) // int(chunk_steps))
+    chunk = -(-int(n_steps) // m)
+    return m * chunk, chunk
 
 
 def chunk_lengths(frame_every: int, chunk_steps: int) -> list:

@@ -156,6 +156,29 @@ class BreakageSetup:
         counts = np.maximum(self._np["n_fragments"][shape], 1)
         return float(np.sum(probs * counts) / max(np.sum(probs), 1e-300))
 
+    def expected_fragment_shapes(self, energy_J_per_kg: float, shape: int = 0) -> np.ndarray:
+        """(S,) the expected number of particles of each shape id that one impact of a
+        ``shape`` particle at E [J/kg] leaves (the parent itself where it stays whole): the
+        split of :meth:`expected_fragments` by shape (they sum to it).  Scenes size their
+        per-vertex-bucket wall lists with it."""
+        cls = int(self._np["shape_class"][shape])
+        n_shapes = self._np["fragment_shape"].shape[0]
+        out = np.zeros(n_shapes)
+        if float(energy_J_per_kg) < self._min_e[cls]:
+            out[shape] = 1.0
+            return out
+        probs = np.array([np.interp(float(energy_J_per_kg), self._knots, self._probs[cls][:, j])
+                          for j in range(self._probs.shape[2])])
+        probs = probs / max(np.sum(probs), 1e-300)
+        for j, p in enumerate(probs):
+            ids = self._np["fragment_shape"][shape, j]
+            ids = ids[ids >= 0]
+            if self._np["n_fragments"][shape, j] == 0 or ids.size == 0:   # stays whole
+                out[shape] += p
+            else:
+                np.add.at(out, ids, p)
+        return out
+
     def tables(self, dtype) -> BreakageTables:
         f = jnp.dtype(dtype)
         t = self._np

@@ -36,7 +36,7 @@ from jaxbreak.physics.planes import plane_reach
 
 __all__ = ["PairState", "allocate_pairs", "reallocate_pairs", "overflowed", "broad_phase", "pair_entries",
            "wall_capacity_for", "pair_capacity_for", "pair_capacities_for", "resize_pairs", "move_springs",
-           "move_history", "candidate_pairs", "shrink_if_slack", "chunk_start"]
+           "move_history", "candidate_pairs", "shrink_if_slack", "shrink_classes", "chunk_start"]
 
 
 @jax.tree_util.register_dataclass
@@ -61,6 +61,10 @@ class PairState:
     #                                         (jaxbreak.step.pairs); 0 = unknown; None: no cache
     seen_key: jax.Array | None = None      # (C, 2) uint32: each slot's key when ``gap`` was last
     #                                         updated (a new particle in a slot has a new key)
+    max_class: jax.Array | None = None     # (2, B) int32: most pairs seen in a step per polyhedron
+    #                                         size class (row 0) and left for its full SAT (row 1),
+    #                                         for sizing StepConfig.pair_capacity / sat_capacity;
+    #                                         None: no size classes
 
     @property
     def config(self):
@@ -138,8 +142,9 @@ def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=No
     wall_capacity = resolve_capacity(wall_capacity, "wall_capacity", lambda: max(
         math.ceil(n_live / 8), math.ceil(capacity_multiplier * reach()), 1) if P else None)
     wall_slots = None if not (P and wall_capacity) else jnp.full((min(wall_capacity, C * P),), C * P, jnp.int32)
+    buckets = scene._pair_buckets()[0]
     if separation_cache is None:
-        separation_cache = scene._pair_buckets()[0] is not None
+        separation_cache = buckets is not None
     if separation_cache not in (True, False):
         raise ValueError(f"separation_cache must be True, False or None, got {separation_cache!r}")
     pstate = PairState(nbrs=nbrs, candidates=candidates, max_candidates=n_real,
@@ -147,7 +152,8 @@ def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=No
                        active_slots=slots, max_active=jnp.zeros((), jnp.int32),
                        wall_slots=wall_slots, max_wall=jnp.zeros((), jnp.int32),
                        gap=jnp.zeros((L,), state.dtype) if separation_cache else None,
-                       seen_key=jnp.asarray(state.key) if separation_cache else None)
+                       seen_key=jnp.asarray(state.key) if separation_cache else None,
+                       max_class=None if buckets is None else jnp.zeros((2, len(buckets)), jnp.int32))
     return _build_wall_list(params, pstate, state.position, jnp.asarray(radius), state.alive)
 
 
@@ -230,19 +236,19 @@ def reallocate_pairs(scene, params, state, old: PairState, start: PairState | No
 
 
 def shrink_if_slack(pstate: PairState, n_live: int, *, multiplier: float = 1.5) -> PairState | None:
-    """Host: shorter active-pair and candidate lists when both would be at most half as
-    long sized for what the last chunk needed, else None.  The new lengths are what
-    :func:`allocate_pairs` gives on "auto": ``multiplier`` x the need (``max_active``,
-    ``max_candidates``, counted since the chunk's start, and the candidates now), at least
-    N/4 and N (``n_live`` alive particles).
+    """Host: a shorter active-pair list and/or candidate list, each cut where it would be at
+    most half as long sized for what the last chunk needed, else None (neither).  The new
+    lengths are what :func:`allocate_pairs` gives on "auto": ``multiplier`` x the need
+    (``max_active``, ``max_candidates``, counted since the chunk's start, and the
+    candidates now), at least N/4 and N (``n_live`` alive particles).
 
     For the flight after a burst: a breaking charge sizes its lists for the burst of new
     fragment pairs (the 160-particle charge: 104 940 active pairs and 221 615 candidates)
     and then needs far fewer as the fragments fly apart, while every step pays for the
     lists' length.  Exact: both lists hold their real entries first, in increasing order,
     then padding, so the cut drops padding only and every candidate keeps its history.
-    One compile; the runner does it at most once a run (a list that grows again is grown
-    as any other: re-allocated and the chunk re-run)."""
+    One compile (with :func:`shrink_classes`, the same one); a list that grows again is
+    grown as any other: re-allocated and the chunk re-run."""
     if pstate.active_slots is None:
         return None
     C, K = pstate.nbrs.idx.shape
@@ -253,8 +259,10 @@ def shrink_if_slack(pstate: PairState, n_live: int, *, multiplier: float = 1.5) 
     need_c = max(int(pstate.max_candidates), int(jnp.sum(pstate.candidates < C * K)))
     need_a = int(pstate.max_active)
     new_l = max(math.ceil(multiplier * need_c), n_live, 1)
+    new_l = new_l if 2 * new_l <= L else L
     new_m = min(max(math.ceil(multiplier * need_a), math.ceil(n_live / 4), 1), new_l)
-    if not (2 * new_l <= L and 2 * new_m <= M):
+    new_m = new_m if 2 * new_m <= M or M > new_l else M   # never longer than the candidates
+    if new_l == L and new_m == M:
         return None
     slots = pstate.active_slots[:new_m]
     return dataclasses.replace(
@@ -263,13 +271,45 @@ def shrink_if_slack(pstate: PairState, n_live: int, *, multiplier: float = 1.5) 
         active_slots=jnp.where(slots >= L, new_l, slots).astype(slots.dtype))
 
 
+def shrink_classes(cfg, pstate: PairState, n_live: int, *, multiplier: float = 1.25):
+    """Host: ``cfg`` with shorter polyhedron size-class lists (``pair_capacity``,
+    ``sat_capacity``) where ``multiplier`` x the most pairs a class had in a step of the
+    last chunk (``PairState.max_class``), in a size bucket, is at most half its capacity;
+    None where no class would be cut.  Sized as :func:`pair_capacities_for` sizes them
+    (floors N/16 and N/64 for ``n_live`` alive particles, quarter-octave buckets), from
+    what the step counted instead of one state.  For the same flight after a burst as
+    :func:`shrink_if_slack`: the 160-particle charge's classes were sized for 32 768 and
+    16 384 pairs and later held a few hundred, while each step pays for their length
+    (25 -> 15 ms a step).  A class list holds its pairs first, then padding: the cut drops
+    padding only (the same contacts; forces to rounding, as XLA may sum arrays of another
+    length in another order)."""
+    if pstate is None or pstate.max_class is None or cfg.pair_capacity is None:
+        return None
+    from jaxbreak.world.state import capacity_bucket
+
+    most = np.asarray(pstate.max_class)
+    n_live = max(int(n_live), 1)
+
+    def cut(old, need, floor):
+        new = tuple(capacity_bucket(max(math.ceil(multiplier * int(n)), floor, 8), minimum=8, steps=4) for n in need)
+        return tuple(n if 2 * n <= o else o for n, o in zip(new, old))
+
+    pair = cut(cfg.pair_capacity, most[0], math.ceil(n_live / 16))
+    sat = None if cfg.sat_capacity is None else tuple(
+        min(a, b) for a, b in zip(cut(cfg.sat_capacity, most[1], math.ceil(n_live / 64)), pair))
+    if pair == tuple(cfg.pair_capacity) and sat == (None if cfg.sat_capacity is None else tuple(cfg.sat_capacity)):
+        return None
+    return dataclasses.replace(cfg, pair_capacity=pair, sat_capacity=sat)
+
+
 def chunk_start(pstate: PairState | None) -> PairState | None:
     """``pstate`` with its 'most seen' counters at zero: what a chunk needs is then what
     it counted (the runner keeps the run's maxima)."""
     if pstate is None:
         return None
     zero = jnp.zeros((), jnp.int32)
-    return dataclasses.replace(pstate, max_active=zero, max_candidates=zero, max_wall=zero)
+    return dataclasses.replace(pstate, max_active=zero, max_candidates=zero, max_wall=zero,
+                               max_class=None if pstate.max_class is None else jnp.zeros_like(pstate.max_class))
 
 
 def overflowed(pstate: PairState):
@@ -402,13 +442,21 @@ def wall_capacity_for(cfg, params, state, *, multiplier: float = 1.5, bucket: in
     """
     if not (cfg.effects.walls and cfg.n_planes) or state.capacity == 0:
         return None
-    radius = params.shapes.radius[state.shape_id]
-    alive = state.alive
+    shape_id = np.asarray(state.shape_id)
+    alive = np.asarray(state.alive)
     if bucket is not None:   # the particles of one vertex bucket (StepConfig.vertex_buckets)
-        alive = alive & (params.shapes.vertex_bucket[state.shape_id] == bucket)
-    near = int(jnp.sum(plane_reach(params.walls, state.position, radius, alive, radius)))   # within 2 r
-    n_live = int(jnp.sum(alive))
+        alive = alive & (np.asarray(params.shapes.vertex_bucket)[shape_id] == bucket)
+    radius = np.asarray(params.shapes.radius)[shape_id]
+    near = int(_entries_near_planes(params.walls, state.position, radius, alive))   # within 2 r
+    n_live = int(alive.sum())
     return int(max(math.ceil(n_live / 8), math.ceil(multiplier * near), 1))
+
+
+@jax.jit
+def _entries_near_planes(walls, position, radius, alive):
+    """The particle-plane entries within two bounding radii (jitted: one compile per shape,
+    not one per eager operation)."""
+    return jnp.sum(plane_reach(walls, position, radius, alive, radius))
 
 
 @functools.partial(jax.jit, static_argnames=("buckets",))

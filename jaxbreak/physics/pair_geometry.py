@@ -9,6 +9,7 @@ Normals point from particle A (``i``) to particle B (``j``).
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -18,7 +19,7 @@ from jaxbreak.core.compaction import compact_mask, map_filled, pad_row
 from jaxbreak.core.errors import ErrorCode
 from jaxbreak.physics import narrowphase as nph
 
-__all__ = ["face_sat_contact", "pair_contacts", "bucketed_face_sat", "centre_line_gap", "centre_line_separated",
+__all__ = ["face_sat_contact", "pair_contacts", "PairContacts", "bucketed_face_sat", "centre_line_gap", "centre_line_separated",
            "support_upper", "facing_faces_gap", "facing_faces_separated", "cube_cell"]
 
 
@@ -175,10 +176,10 @@ def bucketed_face_sat(cfg, params, state, geo, i, j, evaluate, *, separation: bo
     the pairs they do not separate (those they separate also get depth -1: no force, as
     with their negative face-SAT depth).
 
-    Returns ``depth`` (E,), ``normal`` (E, 3), ``point`` (E, 3) and ``overflow`` (int32
-    error bits: ``PAIR_BUCKET_OVERFLOW`` when a class had more pairs than its capacity,
-    ``SAT_OVERFLOW`` when more survived the facing faces than its full-SAT capacity); with
-    ``separation`` also ``gap`` (E,) [m]: the largest separation the tests run on each
+    Returns :class:`PairContacts`: ``depth`` (E,), ``normal`` (E, 3), ``point`` (E, 3),
+    ``overflow`` (int32 error bits: ``PAIR_BUCKET_OVERFLOW`` when a class had more pairs than
+    its capacity, ``SAT_OVERFLOW`` when more survived the facing faces than its full-SAT
+    capacity), ``class_counts`` (2, B) (those counts); with ``separation`` also ``gap`` (E,) [m]: the largest separation the tests run on each
     evaluated pair proved (centre line, facing faces, minus the face-SAT depth), 0 where none
     did (touching, not evaluated) — what the separation cache keeps
     (:mod:`jaxbreak.step.pairs`).
@@ -208,6 +209,7 @@ def bucketed_face_sat(cfg, params, state, geo, i, j, evaluate, *, separation: bo
     normal = jnp.zeros((E, 3), dtype)
     point = jnp.zeros((E, 3), dtype)
     overflow = jnp.zeros((), jnp.int32)
+    counts = []   # per class: (pairs of the class, pairs left for the full SAT)
     bit = lambda hit, code: jnp.where(hit, code, 0).astype(jnp.int32)
     sat_capacity = cfg.sat_capacity or (None,) * len(cfg.pair_buckets)
     for b, ((nv, nf), capacity, narrow) in enumerate(zip(cfg.pair_buckets, cfg.pair_capacity, sat_capacity)):
@@ -216,6 +218,7 @@ def bucketed_face_sat(cfg, params, state, geo, i, j, evaluate, *, separation: bo
                 sel, count = compact_mask((ok & (cls == b))[:, None], capacity)            # indices into pick
                 sel = jnp.where(sel < E, at[jnp.minimum(sel, E - 1)], E)                   # indices into E
                 overflow = overflow | bit(count > capacity, ErrorCode.PAIR_BUCKET_OVERFLOW)
+                class_count = count
             if narrow is not None:   # the facing faces first: the full SAT only where they do not separate
                 with jax.named_scope("facing"):
                     facing_gap = map_filled(lambda e: facing_faces_gap(
@@ -227,6 +230,7 @@ def bucketed_face_sat(cfg, params, state, geo, i, j, evaluate, *, separation: bo
                     sub, count = compact_mask(keep[:, None], narrow)                      # indices into sel
                     overflow = overflow | bit(count > narrow, ErrorCode.SAT_OVERFLOW)
                     sel = jnp.where(sub < capacity, sel[jnp.minimum(sub, capacity - 1)], E)
+            counts.append(jnp.stack([class_count, count]).astype(jnp.int32))
             with jax.named_scope("sat"):
                 side = lambda k: fast_features(feats, sid[k], rot[k], pos[k], nv, nf)
                 d, n, p = map_filled(lambda e: jax.vmap(face_sat_contact)(side(pad_row(i)[e]), side(pad_row(j)[e])),
@@ -237,17 +241,31 @@ def bucketed_face_sat(cfg, params, state, geo, i, j, evaluate, *, separation: bo
                 point = point.at[sel].set(p, mode="drop")
                 if separation:
                     gap = gap.at[sel].max(jnp.maximum(-d, 0), mode="drop")
-    if separation:
-        return depth, normal, point, overflow, gap
-    return depth, normal, point, overflow
+    return PairContacts(depth, normal, point, overflow, gap, jnp.stack(counts, axis=1))
 
 
-def pair_contacts(cfg, params, state, geo, i, j, valid=None, *, separation: bool = False):
-    """(depth, normal, point, overflow): (E,), (E, 3), (E, 3) of E pairs, particle ``i`` (A)
-    with ``j`` (B), and int32 error bits (a size class's list was exceeded: only with
-    ``cfg.bucketed_pairs``, see :func:`bucketed_face_sat`); with ``separation`` a fifth,
-    ``gap`` (E,) [m]: the separation the size classes' tests proved (0 where none did, and
-    for every pair outside them: spheres, one padded table).
+class PairContacts(NamedTuple):
+    """What the narrow phase found for E pairs: ``depth`` (E,) [m] (<= 0: not touching),
+    ``normal`` (E, 3), ``point`` (E, 3) [m]; ``overflow`` int32 error bits (a size class's list
+    was exceeded); ``gap`` (E,) [m] the separation the tests proved (only asked with
+    ``separation``, else None); ``class_counts`` (2, B) int32: the pairs of each size class
+    and those left for its full SAT this step (None without size classes): what the runner
+    sizes the class lists by."""
+
+    depth: jax.Array
+    normal: jax.Array
+    point: jax.Array
+    overflow: jax.Array
+    gap: jax.Array | None = None
+    class_counts: jax.Array | None = None
+
+
+def pair_contacts(cfg, params, state, geo, i, j, valid=None, *, separation: bool = False) -> PairContacts:
+    """:class:`PairContacts` of E pairs, particle ``i`` (A) with ``j`` (B): depth (E,),
+    normal (E, 3), point (E, 3), int32 error bits (a size class's list was exceeded: only
+    with ``cfg.bucketed_pairs``, see :func:`bucketed_face_sat`, which also gives the classes'
+    counts); with ``separation`` ``gap`` (E,) [m]: the separation the size classes' tests
+    proved (0 where none did, and for every pair outside them: spheres, one padded table).
 
     ``i``, ``j`` index the particle arrays padded with one dummy row (the sentinel C);
     ``valid`` (E,) bool: the pairs that need a contact (others may get any depth <= 0).
@@ -257,15 +275,14 @@ def pair_contacts(cfg, params, state, geo, i, j, valid=None, *, separation: bool
     xi, xj = take(state.position, i), take(state.position, j)
     ri, rj = take(geo.radius, i), take(geo.radius, j)
     if not cfg.has_polyhedra:
-        out = (*jax.vmap(nph.sphere_sphere)(xi, ri, xj, rj), no_overflow)
-        return (*out, jnp.zeros(i.shape, xi.dtype)) if separation else out
+        return PairContacts(*jax.vmap(nph.sphere_sphere)(xi, ri, xj, rj), no_overflow,
+                            jnp.zeros(i.shape, xi.dtype) if separation else None)
     si, sj = take(geo.is_sphere, i), take(geo.is_sphere, j)
-    overflow = no_overflow
+    overflow, counts = no_overflow, None
     if cfg.bucketed_pairs:
         evaluate = ~si & ~sj if valid is None else valid & ~si & ~sj
-        out = bucketed_face_sat(cfg, params, state, geo, i, j, evaluate, separation=separation)
-        depth, normal, point, overflow = out[:4]
-        gap = out[4] if separation else None
+        depth, normal, point, overflow, gap, counts = bucketed_face_sat(cfg, params, state, geo, i, j, evaluate,
+                                                                        separation=separation)
     else:   # the one padded table proves nothing the cache keeps
         gap = jnp.zeros(i.shape, state.position.dtype) if separation else None
     if not cfg.bucketed_pairs or cfg.has_spheres:
@@ -297,4 +314,4 @@ def pair_contacts(cfg, params, state, geo, i, j, valid=None, *, separation: bool
         normal = pick(n_ss, n_sp, -n_ps, normal)
         point = pick(p_ss, p_sp, p_ps, point)
         gap = None if gap is None else jnp.where(si | sj, 0, gap)
-    return (depth, normal, point, overflow, gap) if separation else (depth, normal, point, overflow)
+    return PairContacts(depth, normal, point, overflow, gap, counts)

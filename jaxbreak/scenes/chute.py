@@ -41,7 +41,7 @@ from jaxbreak.io.plots import snapshot3d_png
 from jaxbreak.world.scene import Effects, Scene
 from jaxbreak.world.shapes import sphere, uv_sphere
 from jaxbreak.world.state import capacity_bucket
-from jaxbreak.runner import simulate
+from jaxbreak.runner import simulate, whole_chunks
 from jaxbreak.world.walls import mesh_walls, rectangle
 
 __all__ = ["ChuteOptions", "chute_geometry", "chute_scene", "chute_breakage", "run_chute", "chute_record",
@@ -375,17 +375,19 @@ def run_chute(opts: ChuteOptions, *, output: str | None = None, png: str | None 
     scene, extra = chute_scene(opts)
     patterns_s = time.perf_counter() - t0
     state = scene.make_state(capacity=1, position=np.zeros((0, 3)), seed=opts.seed)
-    n_steps = int(math.ceil(opts.duration / scene.dt))
+    n_steps, chunk = int(math.ceil(opts.duration / scene.dt)), opts.chunk_steps
+    if opts.frame_every is None:   # equal chunks: one compiled chunk length (a few steps more)
+        n_steps, chunk = whole_chunks(n_steps, chunk)
     initial = _initial_capacity(scene, opts)
     from jaxbreak.scenes.impact25 import frame_options
 
     # the scene starts empty: first list sizes for the particles expected, not for none (each
     # overflow would grow a list, re-run the chunk and compile a new step)
-    res = simulate(scene, state, n_steps, chunk_steps=opts.chunk_steps, progress=progress, record=chute_record,
+    res = simulate(scene, state, n_steps, chunk_steps=chunk, progress=progress, record=chute_record,
                    checkpoint=checkpoint, checkpoint_every=checkpoint_every, restart=restart,
                    capacity="auto" if opts.capacity is None else int(opts.capacity), initial_capacity=initial,
                    max_neighbors=16, active_capacity=max(64, initial // 2), wall_capacity=max(64, initial // 2),
-                   **frame_options(opts.frame_every, scene.dt, opts.chunk_steps))
+                   **frame_options(opts.frame_every, scene.dt, chunk))
     final = res.state
     acc = chute_accounting(scene, final)
     classes = list(scene.class_names)

@@ -20,7 +20,7 @@ from jaxbreak.breakage.model import default_model, load_model
 from jaxbreak.breakage.cache import cached_library
 from jaxbreak.world.scene import Effects, Scene
 from jaxbreak.observables import psd_fractions, psd_record
-from jaxbreak.world.shapes import uv_sphere
+from jaxbreak.world.shapes import bucket_index, uv_sphere
 from jaxbreak.runner import simulate
 from jaxbreak.scenes.accuracy import preset_summary
 from jaxbreak.world.state import capacity_bucket, random_orientations
@@ -162,6 +162,25 @@ def _grid(n, spacing):
     return (ij - (side - 1) / 2) * spacing
 
 
+def _expected_wall_entries(scene, n: int, energy: float):
+    """Per vertex bucket, a wall-list capacity for ``n`` particles on the plate before and
+    after their impact at E [J/kg]: the particles of the bucket the model expects them to leave
+    (:meth:`~jaxbreak.breakage.setup.BreakageSetup.expected_fragment_shapes`; an upper
+    estimate of those within reach: some fly off), 1.5 n in the parents' bucket, at least n/8,
+    in a size bucket.  Sized before the fragments appear, the first chunk does not overflow
+    its wall list, grow it and re-run with a second compile; a replicate that breaks more
+    than expected still grows it (``WALL_OVERFLOW``).  "auto" where the scene has no buckets."""
+    cfg = scene.step_config()
+    if cfg.vertex_buckets is None or not (cfg.effects.walls and cfg.n_planes):
+        return "auto"
+    per_shape = n * scene.breakage.expected_fragment_shapes(energy)          # (S,)
+    bucket_of = [bucket_index(max(len(t.vertices), 1), cfg.vertex_buckets) for t in scene.shapes]
+    expected = np.bincount(bucket_of, weights=per_shape, minlength=len(cfg.vertex_buckets))
+    # all n parents are within reach before they break (1.5 x, as "auto" sizes them)
+    expected[bucket_of[0]] = max(expected[bucket_of[0]], 1.5 * n)
+    return tuple(capacity_bucket(max(math.ceil(e), math.ceil(n / 8), 1), minimum=8) for e in expected)
+
+
 def run_impact(opts: ImpactOptions, *, library=None, return_states: bool = False, chunk_steps: int | None = None,
                vtk: str | None = None):
     """Run the scene (all replicates as one vmapped run, sharded over ``opts.devices``
@@ -199,6 +218,7 @@ def run_impact(opts: ImpactOptions, *, library=None, return_states: bool = False
         n_steps = 4 * chunk
     res = simulate(scene, batch, n_steps, chunk_steps=chunk, record=psd_record,
                    capacity=capacity, initial_capacity=initial, devices=opts.devices,
+                   wall_capacity=_expected_wall_entries(scene, n, 0.5 * opts.velocity**2),
                    **frame_options(opts.frame_every, scene.dt, None if vtk is None else chunk))
     final, rec = res.state, res.records
     capacity = final.capacity

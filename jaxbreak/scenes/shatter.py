@@ -24,7 +24,7 @@ from jaxbreak.world.scene import Effects, Scene
 from jaxbreak.observables import psd_fractions, psd_record
 from jaxbreak.world.shapes import uv_sphere
 from jaxbreak.world.state import capacity_bucket
-from jaxbreak.runner import simulate
+from jaxbreak.runner import simulate, whole_chunks
 from jaxbreak.scenes.accuracy import preset_summary
 from jaxbreak.world.walls import plane
 from jaxbreak.scenes.impact25 import DEFAULT_CLASSES, auto_dt, frame_options, sinter_breakage
@@ -163,7 +163,9 @@ def run_shatter(opts: ShatterOptions, *, output: str | None = None, png: str | N
     state, initial = charge_state(opts, scene)
     n = state.capacity
     v_impact = math.sqrt(2 * 9.81 * opts.height)
-    n_steps = int(math.ceil(opts.duration / scene.dt))
+    n_steps, chunk = int(math.ceil(opts.duration / scene.dt)), opts.chunk_steps
+    if opts.frame_every is None:   # equal chunks: one compiled chunk length (a few steps more)
+        n_steps, chunk = whole_chunks(n_steps, chunk)
     summary = {"scene": "shatter", **preset_summary("shatter", opts.accuracy),
                "dt_scale": opts.dt_scale, "exact_polyhedra": opts.exact_polyhedra, "n_particles": n, "drop_height_m": opts.height,
                "impact_velocity_m_s": v_impact, "specific_energy_J_per_kg": 0.5 * v_impact**2,
@@ -172,8 +174,8 @@ def run_shatter(opts: ShatterOptions, *, output: str | None = None, png: str | N
                "resolution": opts.resolution, **extra}
     record = psd_record if opts.breakage else None
     kw = {"record": record} if record is not None else {}
-    res = simulate(scene, state, n_steps, chunk_steps=opts.chunk_steps,
-                   **frame_options(opts.frame_every, scene.dt, opts.chunk_steps),
+    res = simulate(scene, state, n_steps, chunk_steps=chunk,
+                   **frame_options(opts.frame_every, scene.dt, chunk),
                    progress=progress, capacity="auto" if opts.capacity is None else int(opts.capacity),
                    initial_capacity=initial, checkpoint=checkpoint, checkpoint_every=checkpoint_every,
                    restart=restart, **kw)

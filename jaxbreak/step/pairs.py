@@ -111,7 +111,7 @@ def pair_stage(cfg, params, state, geo, pairs: PairState, forces: Forces, select
             evaluate = valid & ~apart
     with jax.named_scope("geometry"):
         found = pair_contacts(cfg, params, state, geo, i, j, evaluate, separation=cache)
-        depth, normal, point, class_overflow = found[:4]
+        depth, normal, point, class_overflow = found.depth, found.normal, found.point, found.overflow
     depth = jnp.where(valid, depth, -1)
     if cfg.bucketed_pairs:   # a size class's list exceeded (its bits): the runner grows it, re-runs
         state = state.replace(errors=state.errors | class_overflow)
@@ -163,9 +163,11 @@ def pair_stage(cfg, params, state, geo, pairs: PairState, forces: Forces, select
         else:
             out, spring, (i_r, j_r, r) = contacts(jnp.arange(E, dtype=jnp.int32))
     pairs = dataclasses.replace(pairs, nbrs=nbrs, spring=spring, active_slots=slots, max_active=max_active)
+    if pairs.max_class is not None and found.class_counts is not None:   # the runner sizes the classes by it
+        pairs = dataclasses.replace(pairs, max_class=jnp.maximum(pairs.max_class, found.class_counts))
     if cache:   # pairs tested now keep what they proved (less a rounding margin), the others shrink
         margin = 16 * jnp.finfo(depth.dtype).eps * scale
-        kept = jnp.where(apart, remaining, jnp.maximum(found[4] - margin, 0)).astype(pairs.gap.dtype)
+        kept = jnp.where(apart, remaining, jnp.maximum(found.gap - margin, 0)).astype(pairs.gap.dtype)
         gap = jnp.zeros((L,), kept.dtype).at[entry].set(kept, mode="drop")
         pairs = dataclasses.replace(pairs, gap=gap, seen_key=state.key)
     forces = forces.add(*out)

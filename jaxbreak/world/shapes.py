@@ -309,7 +309,8 @@ def vertex_buckets(templates: Sequence[ShapeTemplate], *, smallest: int = 16) ->
     return tuple(sorted({max(smallest, 1 << (c - 1).bit_length()) for c in counts}))
 
 
-def _bucket_of(n: int, buckets) -> int:
+def bucket_index(n: int, buckets) -> int:
+    """The bucket (index into :func:`vertex_buckets`' sizes) of a shape of ``n`` vertices."""
     return next(b for b, size in enumerate(buckets) if n <= size)
 
 
@@ -332,7 +333,7 @@ def build_shape_table(templates: Sequence[ShapeTemplate], *, dtype="float32",
     n_vertices = np.array([max(len(t.vertices), 1) for t in templates], np.int32)
     bucket_of = bucket_tables = None
     if buckets:
-        bucket_of = jnp.asarray([_bucket_of(n, buckets) for n in n_vertices], jnp.int32)
+        bucket_of = jnp.asarray([bucket_index(n, buckets) for n in n_vertices], jnp.int32)
         bucket_tables = tuple(jnp.asarray(verts[:, :min(size, n_vert)], dtype) for size in buckets)
     return ShapeTable(
         n_vertices=jnp.asarray(n_vertices), vertex_bucket=bucket_of, bucket_vertices=bucket_tables,

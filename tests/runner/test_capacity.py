@@ -124,6 +124,26 @@ def test_bad_capacity_options_are_named():
     with pytest.raises(ValueError, match="capacity \\(2\\) is below"):
         simulate(scene, state(N, 0), 1, capacity=2)
     assert int(ErrorCode.SLOT_OVERFLOW) == 2
+    n_buckets = len(scene.step_config().vertex_buckets)
+    for bad in ((64,) * (n_buckets + 1), (0,) * n_buckets, (1.5,) * n_buckets):
+        with pytest.raises(ValueError, match="wall_capacity as a tuple must hold one positive integer per vertex"):
+            simulate(scene, state(N, 0), 1, wall_capacity=bad)
+
+
+def test_expected_fragment_shapes_split_the_expected_fragments_by_shape():
+    """The scenes' per-bucket wall lists are sized from ``expected_fragment_shapes``: its
+    split sums to ``expected_fragments`` at every energy, puts weight only on the parent
+    and its patterns' fragments, and below the model's minimum energy leaves the parent."""
+    scene, _, _ = _setup("float32")
+    setup = scene.breakage
+    tables = setup.tables("float32")
+    made = set(np.asarray(tables.fragment_shape)[0].ravel().tolist()) - {-1}
+    for energy in (0.0, 5.0, 50.0, 112.5, 400.0):
+        split = setup.expected_fragment_shapes(energy)
+        assert split.sum() == pytest.approx(setup.expected_fragments(energy), rel=1e-12)
+        assert np.all(split >= 0) and set(np.flatnonzero(split).tolist()) <= made | {0}
+    low = setup.expected_fragment_shapes(0.0)
+    assert low[0] == 1.0 and low.sum() == 1.0
 
 
 @pytest.mark.slow

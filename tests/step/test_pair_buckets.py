@@ -60,6 +60,13 @@ def test_pair_classes_equal_single_padded_evaluation(dtype, with_spheres):
     padded = dataclasses.replace(cfg, pair_buckets=None)
     (fb, sb, pb), (fp, sp, pp) = [_pair_stage(c, params, state, pairs) for c in (bucketed, padded)]
     assert int(sb.errors) == 0
+    # the step's count of each class's pairs (what the runner sizes the classes by) equals
+    # the host's classification of the same pairs (contact_lists._class_pairs)
+    cls, facing = _class_pairs(cfg, params, state, pairs)
+    B = len(cfg.pair_buckets)
+    np.testing.assert_array_equal(np.asarray(pb.max_class),
+                                  [np.bincount(cls, minlength=B)[:B], np.bincount(cls[~facing], minlength=B)[:B]])
+    assert pp.max_class is not None and not np.any(np.asarray(pp.max_class))   # one padded table: no classes
     n_touch = int(np.sum(np.asarray(fp.n_contacts))) // 2
     assert n_touch > 30, n_touch
     assert_same_forces(fb, fp, dtype)
@@ -81,8 +88,38 @@ def test_pair_class_overflow_sets_its_bit():
         assert int(st.errors) == bit, (int(st.errors), bit)
     enough = dataclasses.replace(cfg, pair_capacity=full, sat_capacity=pair_capacity_for(cfg, params, state, pairs,
                                                                                          narrow=True))
-    _, st, _ = _pair_stage(enough, params, state, pairs)
+    f_enough, st, p_enough = _pair_stage(enough, params, state, pairs)
     assert int(st.errors) == 0
+    # cutting a class list to what it holds drops padding only (contact_lists.shrink_classes):
+    # the same contacts and forces as lists four times as long (to rounding: XLA may sum
+    # arrays of other lengths in another order, measured up to 3e-6 relative in float32)
+    roomy = dataclasses.replace(enough, pair_capacity=tuple(4 * c for c in enough.pair_capacity),
+                                sat_capacity=tuple(4 * c for c in enough.sat_capacity))
+    f_roomy, _, p_roomy = _pair_stage(roomy, params, state, pairs)
+    np.testing.assert_array_equal(np.asarray(f_enough.n_contacts), np.asarray(f_roomy.n_contacts))
+    assert_same_forces(f_enough, f_roomy, "float32")
+    np.testing.assert_array_equal(np.asarray(p_enough.max_class), np.asarray(p_roomy.max_class))
+
+
+def test_shrink_classes_cuts_only_the_classes_at_most_half_used():
+    """``shrink_classes`` sizes a class as ``pair_capacities_for`` does, from the step's
+    count (``PairState.max_class``), and cuts only where that halves it."""
+    from jaxbreak.broadphase.contact_lists import shrink_classes
+    from jaxbreak.world.state import capacity_bucket
+
+    scene, state = _cluster("float32", False)
+    cfg = scene.step_config()
+    B = len(cfg.pair_buckets)
+    cfg = dataclasses.replace(cfg, pair_capacity=(4096,) * B, sat_capacity=(1024,) * B)
+    pairs = allocate_pairs(scene, scene.params(), state)
+    most = np.zeros((2, B), np.int32)
+    most[:, 0] = (3000, 900)       # needs 1.25 x: more than half of 4096 and 1024: kept
+    most[:, 1] = (100, 10)         # cut to the floors' and counts' buckets
+    new = shrink_classes(cfg, dataclasses.replace(pairs, max_class=jnp.asarray(most)), n_live=40)
+    assert new.pair_capacity[0] == 4096 and new.sat_capacity[0] == 1024
+    assert new.pair_capacity[1] == capacity_bucket(125, minimum=8, steps=4) <= 4096 // 2
+    assert new.sat_capacity[1] == capacity_bucket(13, minimum=8, steps=4) <= 1024 // 2
+    assert shrink_classes(new, dataclasses.replace(pairs, max_class=jnp.asarray(most)), n_live=40) is None
 
 
 def _candidates(idx, spare):
