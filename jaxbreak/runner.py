@@ -308,14 +308,9 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
         caps = tuple(capacity_bucket(max(c), minimum=8) for c in caps)
         return caps if cfg.vertex_buckets is not None else caps[0]
 
-    if isinstance(wall_capacity, tuple):   # one per vertex bucket (a scene's own estimate)
-        if cfg.vertex_buckets is None or len(wall_capacity) != len(cfg.vertex_buckets) or not all(
-                isinstance(c, (int, np.integer)) and not isinstance(c, bool) and c >= 1 for c in wall_capacity):
-            raise ValueError(f"wall_capacity as a tuple must hold one positive integer per vertex bucket "
-                             f"({0 if cfg.vertex_buckets is None else len(cfg.vertex_buckets)}), got {wall_capacity!r}")
-        wall_capacity = tuple(int(c) for c in wall_capacity)
-    else:
-        wall_capacity = resolve_capacity(wall_capacity, "wall_capacity", lambda: auto_wall_capacity(state))
+    # a tuple: one per vertex bucket (a scene's own estimate)
+    wall_capacity = resolve_capacity(wall_capacity, "wall_capacity", lambda: auto_wall_capacity(state),
+                                     buckets=None if cfg.vertex_buckets is None else len(cfg.vertex_buckets))
     if cfg.n_planes and wall_capacity is not None:
         if cfg.vertex_buckets is not None and not isinstance(wall_capacity, tuple):
             wall_capacity = (wall_capacity,) * len(cfg.vertex_buckets)
@@ -377,6 +372,7 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
     retried_nonfinite = False     # this chunk was re-run after a non-finite state with a capacity overflow
     shrinks = 0                   # times the pair lists / size classes were cut after a burst
     seen = {"max_active": 0, "max_candidates": 0, "max_wall": 0}   # the run's maxima (the lists count per chunk)
+    n_live = int(np.sum(np.asarray(state.alive)))   # live particles at the last accepted chunk's end
     while done < n_steps:
         n = min(chunk_steps if frame_every is None else interval[starts.index(done % frame_every)], n_steps - done)
         pairs = chunk_start(pairs)
@@ -466,12 +462,11 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
                 pairs = resize_pairs(pairs, grown, cfg.n_planes)
             reallocations += 1
             continue
-        live_before = int(np.sum(np.asarray(state.alive)))
         state, pairs = new_state, new_pairs
         retried_nonfinite = False
+        live_before, n_live = n_live, int(np.sum(np.asarray(state.alive)))
         if pairs is not None:
             seen = {k: max(v, int(getattr(pairs, k))) for k, v in seen.items() if getattr(pairs, k) is not None}
-            n_live = int(np.sum(np.asarray(state.alive)))
             if shrinks < _MAX_SHRINKS and done + n < n_steps and n_live <= 1.01 * live_before:
                 # after a burst (fragments flying apart) every step pays for the burst's lists
                 # and size classes: those at most half used are cut (one compile for all); not

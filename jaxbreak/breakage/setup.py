@@ -148,18 +148,12 @@ class BreakageSetup:
         model's probabilities at E (Fig. 3) times the patterns' fragment counts.  Scenes use
         it to size their first slot window (multiple breakage may add more; the runner
         grows the slots when it does)."""
-        cls = int(self._np["shape_class"][shape])
-        probs = np.array([np.interp(float(energy_J_per_kg), self._knots, self._probs[cls][:, j])
-                          for j in range(self._probs.shape[2])])
-        if float(energy_J_per_kg) < self._min_e[cls]:
-            return 1.0
-        counts = np.maximum(self._np["n_fragments"][shape], 1)
-        return float(np.sum(probs * counts) / max(np.sum(probs), 1e-300))
+        return float(np.sum(self.expected_fragment_shapes(energy_J_per_kg, shape)))
 
     def expected_fragment_shapes(self, energy_J_per_kg: float, shape: int = 0) -> np.ndarray:
         """(S,) the expected number of particles of each shape id that one impact of a
         ``shape`` particle at E [J/kg] leaves (the parent itself where it stays whole): the
-        split of :meth:`expected_fragments` by shape (they sum to it).  Scenes size their
+        split of :meth:`expected_fragments` by shape (which is their sum).  Scenes size their
         per-vertex-bucket wall lists with it."""
         cls = int(self._np["shape_class"][shape])
         n_shapes = self._np["fragment_shape"].shape[0]

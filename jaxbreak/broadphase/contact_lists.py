@@ -285,18 +285,17 @@ def shrink_classes(cfg, pstate: PairState, n_live: int, *, multiplier: float = 1
     length in another order)."""
     if pstate is None or pstate.max_class is None or cfg.pair_capacity is None:
         return None
-    from jaxbreak.world.state import capacity_bucket
 
     most = np.asarray(pstate.max_class)
     n_live = max(int(n_live), 1)
 
-    def cut(old, need, floor):
-        new = tuple(capacity_bucket(max(math.ceil(multiplier * int(n)), floor, 8), minimum=8, steps=4) for n in need)
+    def cut(old, need, share):
+        new = _class_capacities(need, n_live, share, multiplier)
         return tuple(n if 2 * n <= o else o for n, o in zip(new, old))
 
-    pair = cut(cfg.pair_capacity, most[0], math.ceil(n_live / 16))
+    pair = cut(cfg.pair_capacity, most[0], 16)
     sat = None if cfg.sat_capacity is None else tuple(
-        min(a, b) for a, b in zip(cut(cfg.sat_capacity, most[1], math.ceil(n_live / 64)), pair))
+        min(a, b) for a, b in zip(cut(cfg.sat_capacity, most[1], 64), pair))
     if pair == tuple(cfg.pair_capacity) and sat == (None if cfg.sat_capacity is None else tuple(cfg.sat_capacity)):
         return None
     return dataclasses.replace(cfg, pair_capacity=pair, sat_capacity=sat)
@@ -512,7 +511,6 @@ def pair_capacities_for(cfg, params, state, pstate: PairState, *, multiplier: fl
     runner grows and re-runs."""
     if cfg.pair_buckets is None or pstate is None:
         return None, None
-    from jaxbreak.world.state import capacity_bucket
 
     if state.position.ndim == 3:
         members = [pair_capacities_for(cfg, params, jax.tree_util.tree_map(lambda x: x[r], state),
@@ -522,13 +520,19 @@ def pair_capacities_for(cfg, params, state, pstate: PairState, *, multiplier: fl
     cls, facing = _class_pairs(cfg, params, state, pstate)
     n_live = int(jnp.sum(state.alive))
     B = len(cfg.pair_buckets)
+    counts = lambda classes: np.bincount(classes, minlength=B)[:B]
+    return (_class_capacities(counts(cls), n_live, 16, multiplier),
+            _class_capacities(counts(cls[~facing]), n_live, 64, multiplier))
 
-    def sized(classes, floor):
-        # four steps per octave: a class's pairs cost V_b F_b each, more than a rare re-compile
-        return tuple(capacity_bucket(max(math.ceil(multiplier * int(c)), floor, 8), minimum=8, steps=4)
-                     for c in np.bincount(classes, minlength=B)[:B])
 
-    return sized(cls, math.ceil(n_live / 16)), sized(cls[~facing], math.ceil(n_live / 64))
+def _class_capacities(counts, n_live: int, share: int, multiplier: float) -> tuple:
+    """Per size class: ``multiplier`` x its pairs, at least N/``share`` (N alive particles:
+    spare slots change nothing) and 8, in a quarter-octave size bucket (a class's pairs cost
+    V_b F_b each, more than a rare re-compile)."""
+    from jaxbreak.world.state import capacity_bucket
+
+    floor = math.ceil(int(n_live) / share)
+    return tuple(capacity_bucket(max(math.ceil(multiplier * int(c)), floor, 8), minimum=8, steps=4) for c in counts)
 
 
 def pair_capacity_for(cfg, params, state, pstate: PairState, *, multiplier: float = 1.25,

@@ -2,8 +2,10 @@
 
 :func:`enable_compilation_cache` points ``jax_compilation_cache_dir`` at
 ``$JAXBREAK_COMPILE_CACHE_DIR`` (or ``<user cache dir>/jaxbreak/xla``) and caches every
-program that took at least 0.5 s to compile.  JAX reads the folder when it compiles the
-first program of the process, so call this before anything is jitted.
+program (``MIN_COMPILE_TIME_S`` = 0).  JAX reads the folder when it compiles the
+first program of the process, so call this before anything is jitted.  Every program is
+cached, the small host-side ones too: a warm ``impact25`` compiles ~70 of them (state set-up,
+list sizing), ~40 ms each, and reads each back from the cache in a few ms.
 """
 from __future__ import annotations
 
@@ -14,7 +16,7 @@ from jaxbreak.breakage.cache import cache_disabled_by_env, user_cache_dir
 __all__ = ["MIN_COMPILE_TIME_S", "compile_cache_folder", "enable_compilation_cache"]
 
 #: programs that compiled faster than this [s] are not written to the cache
-MIN_COMPILE_TIME_S = 0.5
+MIN_COMPILE_TIME_S = 0.0
 
 
 def compile_cache_folder() -> str | None:

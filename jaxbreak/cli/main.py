@@ -221,6 +221,9 @@ def _run_impact25(args):
     png = impact25_png(args)
     check_outputs([("--png", png)])    # the default picture's folder too, before any work
     _x64(args, "impact25")
+    if png is not None:
+        from jaxbreak.io.psd import preload_plotting
+        preload_plotting()
     out = run_impact(ImpactOptions(
         accuracy=args.accuracy, velocity=args.velocity, replicates=args.replicates, model=args.model, n_particles=args.particles,
         resolution=args.resolution, levels=args.levels, delay=args.delay, stiffness=args.stiffness, dt=args.dt,

@@ -54,9 +54,16 @@ def optional_positive_int(value, name: str) -> int | None:
     return int(value)
 
 
-def resolve_capacity(value, name: str, auto: Callable[[], int | None]) -> int | None:
-    """A capacity option: "auto" -> ``auto()``, None -> None, else a positive int
-    (anything else is a ValueError naming ``name``)."""
+def resolve_capacity(value, name: str, auto: Callable[[], int | None], *, buckets: int | None = None):
+    """A capacity option: "auto" -> ``auto()``, None -> None, else a positive int; with
+    ``buckets`` (the scene's vertex buckets, None or 0: none) also a tuple of that many
+    positive ints, one per bucket.  Anything else is a ValueError naming ``name``."""
+    if isinstance(value, tuple):
+        if not buckets or len(value) != buckets or not all(
+                isinstance(c, (int, np.integer)) and not isinstance(c, bool) and c >= 1 for c in value):
+            raise ValueError(f"{name} as a tuple must hold one positive integer per vertex bucket "
+                             f"({buckets or 0}), got {value!r}")
+        return tuple(int(c) for c in value)
     if isinstance(value, str):
         if value != "auto":
             raise ValueError(f"{name} must be 'auto', None or a positive integer, got {value!r}")

@@ -10,7 +10,7 @@ import numpy as np
 
 from jaxbreak.core.files import atomic_path, save_png
 
-__all__ = ["psd_from_summary", "write_psd_csv", "psd_png"]
+__all__ = ["psd_from_summary", "write_psd_csv", "psd_png", "preload_plotting"]
 
 
 def psd_from_summary(summary: dict) -> dict | None:
@@ -56,6 +56,24 @@ def write_psd_csv(path, psd: dict) -> str:
                        "" if psd["expected"] is None else f"{psd['expected'][j]:.9g}"]
                 w.writerow(row + ([f"{x:.9g}" for x in per[j]] if per else []))
     return os.fspath(path)
+
+
+def preload_plotting() -> None:
+    """Import matplotlib (Agg) in a background thread, so that a command which ends with a
+    picture pays its ~1 s import while XLA compiles and runs (which release the GIL), not
+    after.  :func:`psd_png` imports it as usual (waiting for the thread if it is not done)."""
+    import threading
+
+    def load():
+        try:
+            import matplotlib
+
+            matplotlib.use("Agg", force=False)
+            import matplotlib.pyplot  # noqa: F401
+        except Exception:   # only saves time: psd_png reports a missing matplotlib itself
+            pass
+
+    threading.Thread(target=load, name="jaxbreak-preload-matplotlib", daemon=True).start()
 
 
 def psd_png(path, psd: dict, *, title: str = "") -> str:

@@ -107,7 +107,7 @@ def resolve(scene: str, accuracy: str, given: dict) -> dict:
 
 def apply(opts, scene: str) -> None:
     """Fill the unset (None) preset fields of a frozen options dataclass in place (from
-    ``__post_init__``)."""
+    ``__post_init__``); a ValueError naming ``accuracy`` for an unknown preset."""
     names = [n for n in ("dt_scale", "resolution", "dtype", "delay", "exact_polyhedra", "steps_per_contact")
              if hasattr(opts, n)]
     given = {n: getattr(opts, n) for n in names}

@@ -91,7 +91,6 @@ class ChuteOptions:
         from jaxbreak.scenes import accuracy
         from jaxbreak.scenes.impact25 import _check_frame_every
 
-        accuracy.check_accuracy(self.accuracy)
         accuracy.apply(self, "chute")
 
         _check_frame_every(self.frame_every)

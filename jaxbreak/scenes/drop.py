@@ -83,7 +83,6 @@ class DropOptions:
         from jaxbreak.core.validation import finite_number
         from jaxbreak.scenes import accuracy
 
-        accuracy.check_accuracy(self.accuracy)
         accuracy.apply(self, "drop")
 
         check_devices(self.devices)

@@ -178,7 +178,7 @@ def _breaking(velocity, levels, n_full, n_small, *, ceiling=None, offset=0.0, pa
     ``ceiling`` m above the plate sends the fragments back for further impacts (multiple
     breakage); ``offset`` < 0 starts the fragments overlapped (with particle contact)."""
     def build(size, dtype):
-        from jaxbreak.scenes.impact25 import ImpactOptions, impact_scene
+        from jaxbreak.scenes.impact25 import ImpactOptions, grid_xy, impact_scene
         from jaxbreak.world.state import random_orientations
 
         n = n_full if size == "full" else n_small
@@ -190,9 +190,7 @@ def _breaking(velocity, levels, n_full, n_small, *, ceiling=None, offset=0.0, pa
             walls.append(plane([0, 0, ceiling], [0, 0, -1], material=1, name="ceiling"))
         scene, _, _ = impact_scene(opts, walls=walls, particle_contact=particle_contact)
         parent = scene.shapes[0]
-        side = math.ceil(math.sqrt(n))
-        ij = np.array([(i, j) for i in range(side) for j in range(side)][:n], float) * 1.6 * opts.diameter
-        pos = np.column_stack([ij, np.full(n, parent.radius + 1e-3)])
+        pos = np.column_stack([grid_xy(n, 1.6 * opts.diameter), np.full(n, parent.radius + 1e-3)])
         state = scene.make_state(capacity=n, position=pos, velocity=[0, 0, -velocity],
                                  orientation=random_orientations(n, 3), seed=1)
         steps = _contact_steps(scene, parent, velocity, 1e-3, contacts=1.5) + 2 * opts.delay
@@ -275,9 +273,7 @@ def run_case(name: str, *, size: str = "small", dtype: str = "float32") -> dict:
     mass0 = float(np.sum(np.asarray(state.mass, np.float64)[np.asarray(state.alive)]))
     pe0 = float(np.sum((np.asarray(state.mass, np.float64) * G * np.asarray(state.position, np.float64)[:, 2])
                        [np.asarray(state.alive)]))
-    from jaxbreak.observables import kinetic_energy as ke
-
-    e0 = float(ke(state)) + pe0
+    e0 = float(kinetic_energy(state)) + pe0
     n_alive = r["n_alive"]
     lost = float(np.max(np.maximum.accumulate(np.concatenate([[float(np.sum(state.alive))], n_alive])) -
                         np.concatenate([[float(np.sum(state.alive))], n_alive])))

@@ -26,7 +26,7 @@ from jaxbreak.scenes.accuracy import preset_summary
 from jaxbreak.world.state import capacity_bucket, random_orientations
 from jaxbreak.world.walls import plane
 
-__all__ = ["ImpactOptions", "impact_scene", "run_impact", "scene_force_law"]
+__all__ = ["ImpactOptions", "grid_xy", "impact_scene", "run_impact", "scene_force_law"]
 
 DEFAULT_CLASSES = ("25-40", "16-25", "10-16", "6-10", "0-6")
 
@@ -63,7 +63,6 @@ class ImpactOptions:
         from jaxbreak.core.devices import check_devices
         from jaxbreak.scenes import accuracy
 
-        accuracy.check_accuracy(self.accuracy)
         accuracy.apply(self, "impact25")
         check_devices(self.devices)
         _check_frame_every(self.frame_every)
@@ -156,7 +155,9 @@ def impact_scene(opts: ImpactOptions, *, library=None, walls=None, particle_cont
     return scene, model, source
 
 
-def _grid(n, spacing):
+def grid_xy(n: int, spacing: float) -> np.ndarray:
+    """(n, 2) x, y [m] of ``n`` particles on a square grid of pitch ``spacing`` [m] centred on
+    the origin (row by row; the last row may be short)."""
     side = math.ceil(math.sqrt(n))
     ij = np.array([(i, j) for i in range(side) for j in range(side)][:n], float)
     return (ij - (side - 1) / 2) * spacing
@@ -184,8 +185,8 @@ def _expected_wall_entries(scene, n: int, energy: float):
 def run_impact(opts: ImpactOptions, *, library=None, return_states: bool = False, chunk_steps: int | None = None,
                vtk: str | None = None):
     """Run the scene (all replicates as one vmapped run, sharded over ``opts.devices``
-    devices: :mod:`jaxbreak.core.devices`); returns the summary (and the
-    final batched state and the records if asked).  ``vtk``: folder for a ParaView time
+    devices: :mod:`jaxbreak.core.devices`; one replicate unbatched); returns the summary (and
+    the final state and the records, both with a leading replicate axis, if asked).  ``vtk``: folder for a ParaView time
     series (a frame per chunk; replicate r of several in ``vtk/replicate_<rrr>``).
 
     The particle slots start at the expected number of particles after the impact (the
@@ -198,7 +199,7 @@ def run_impact(opts: ImpactOptions, *, library=None, return_states: bool = False
     n = int(opts.n_particles)
     parent = scene.shapes[0]
     gap = 1e-3
-    xy = _grid(n, 1.6 * opts.diameter)
+    xy = grid_xy(n, 1.6 * opts.diameter)
     pos = np.column_stack([xy, np.full(n, parent.radius + gap)])
     expected = setup.expected_fragments(0.5 * opts.velocity**2)
     initial = capacity_bucket(math.ceil(1.25 * n * expected))
@@ -211,7 +212,9 @@ def run_impact(opts: ImpactOptions, *, library=None, return_states: bool = False
     states = [scene.make_state(capacity=n, position=pos, velocity=[0, 0, -opts.velocity],
                                orientation=random_orientations(n, 7919 * (opts.seed + r)), seed=opts.seed + r)
               for r in range(opts.replicates)]
-    batch = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
+    # one replicate runs unbatched: tracing the vmap of the step costs more than the run
+    one = opts.replicates == 1
+    batch = states[0] if one else jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *states)
     capacity = "auto" if opts.capacity is None else int(opts.capacity)
     chunk = chunk_steps or max(math.ceil(n_steps / 4), 1)
     if chunk_steps is None:     # four whole chunks (up to 3 steps more): one compiled chunk length, not two
@@ -221,6 +224,12 @@ def run_impact(opts: ImpactOptions, *, library=None, return_states: bool = False
                    wall_capacity=_expected_wall_entries(scene, n, 0.5 * opts.velocity**2),
                    **frame_options(opts.frame_every, scene.dt, None if vtk is None else chunk))
     final, rec = res.state, res.records
+    if vtk is not None:
+        from jaxbreak.io.geometry import scene_geometry
+        from jaxbreak.io.vtk import write_vtk_runs
+        write_vtk_runs(vtk, res.frames, scene_geometry(scene), final=final)
+    if one:   # the summary reads (R, ...) arrays
+        final, rec = jax.tree_util.tree_map(lambda x: np.asarray(x)[None], (final, rec))
     capacity = final.capacity
     cm = np.asarray(rec["class_mass"])[:, -1]          # (R, J) at the end
     psd = psd_fractions(cm)
@@ -251,9 +260,6 @@ def run_impact(opts: ImpactOptions, *, library=None, return_states: bool = False
         "particle_contact": False,
     }
     if vtk is not None:
-        from jaxbreak.io.geometry import scene_geometry
-        from jaxbreak.io.vtk import write_vtk_runs
-        write_vtk_runs(vtk, res.frames, scene_geometry(scene), final=final)
         out["vtk"] = vtk
     if return_states:
         return out, final, rec

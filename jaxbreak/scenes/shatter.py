@@ -63,7 +63,6 @@ class ShatterOptions:
         from jaxbreak.scenes import accuracy
         from jaxbreak.scenes.impact25 import _check_frame_every
 
-        accuracy.check_accuracy(self.accuracy)
         accuracy.apply(self, "shatter")
 
         _check_frame_every(self.frame_every)
