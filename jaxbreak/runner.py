@@ -21,6 +21,7 @@ import jax
 import numpy as np
 
 from jaxbreak.broadphase.contact_lists import (allocate_pairs, chunk_start, overflowed, pair_capacities_for,
+                                              peak_class_capacities,
                                               reallocate_pairs, resize_pairs, shrink_classes, shrink_if_slack,
                                               wall_capacity_for)
 from jaxbreak.core.devices import batch_compiler_options, batch_sharding, check_devices
@@ -422,7 +423,7 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
                 # size every class for 1.5 x the chunk's end (fragments keep appearing; a re-run
                 # costs a compile and a chunk), at least doubling the one that overflowed
                 if needed is None:   # one pass over the pairs sizes both lists
-                    needed = pair_capacities_for(cfg, params, new_state, new_pairs, multiplier=1.5)
+                    needed = _class_needs(cfg, params, new_state, new_pairs, new_pairs)
                 cfg = dataclasses.replace(cfg, **{field: _grown_capacity(getattr(cfg, field), needed[k])})
                 grew = True
         if pairs is not None and bool(overflowed(new_pairs)):
@@ -432,7 +433,7 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
             if end_list is not None and cfg.pair_capacity is not None:
                 # the truncated list hid what the pair classes need too: measured on the
                 # complete list at the chunk's end, so that one re-run is enough
-                est = pair_capacities_for(cfg, params, new_state, end_list, multiplier=1.5)
+                est = _class_needs(cfg, params, new_state, end_list, new_pairs)
                 at_least = lambda old, e: None if old is None else tuple(max(a, b) for a, b in zip(old, e))
                 cfg = dataclasses.replace(cfg, pair_capacity=at_least(cfg.pair_capacity, est[0]),
                                           sat_capacity=at_least(cfg.sat_capacity, est[1]))
@@ -550,17 +551,32 @@ def _grown_capacity(old, estimate):
     return tuple(2 * o for o in old) if new == old else new
 
 
+def _class_needs(cfg, params, end_state, end_list, counted):
+    """(pair_capacity, sat_capacity) after a size class overflowed: 1.5 x what the chunk's end
+    needs (``end_list``) and 1.5 x the most the step counted in one step of the chunk
+    (``counted.max_class``: a burst's fragments have flown apart by the chunk's end, and
+    sized from the end alone the chunk re-ran once per doubling).  The full-SAT lists get at
+    least half their class's: a chunk whose neighbour list overflowed counted too few of
+    them, and a longer list costs little (only its filled chunks are evaluated)."""
+    needed = pair_capacities_for(cfg, params, end_state, end_list, multiplier=1.5)
+    peak = peak_class_capacities(cfg, counted, int(np.sum(np.asarray(end_state.alive))))
+    if peak is not None:
+        needed = tuple(e if p is None else tuple(max(a, b) for a, b in zip(e, p)) for e, p in zip(needed, peak))
+    pair, sat = needed
+    return pair, tuple(max(s, p // 2) for s, p in zip(sat, pair))
+
+
 def _slots_needed(cfg, n, record, batched, params, state, pairs, limit, max_capacity) -> int:
-    """Host, on the error path only: re-run the chunk with doubled slots until breakage
-    fits, to name the capacity a fixed-capacity run needs."""
-    window = state.capacity
-    while window < max_capacity:
-        window = capacity_bucket(2 * window)
-        trial_state = resize_state(state, window)
-        trial_pairs = None if pairs is None else resize_pairs(pairs, window, cfg.n_planes)
-        out, _, _ = _compiled_chunk(cfg, n, record, batched)(params, trial_state, trial_pairs)
-        if not _bits(out.errors) & ErrorCode.SLOT_OVERFLOW:
-            return live_extent(out)
+    """Host, on the error path only: re-run the chunk once with ``max_capacity`` slots to
+    name the capacity a fixed-capacity run needs (the slots it filled; ``max_capacity``
+    itself, "at least", where even those ran out).  One trial, one compile: doubling the
+    slots until breakage fits compiled once per doubling."""
+    window = capacity_bucket(max(int(max_capacity), state.capacity))
+    trial_state = resize_state(state, window)
+    trial_pairs = None if pairs is None else resize_pairs(pairs, window, cfg.n_planes)
+    out, _, _ = _compiled_chunk(cfg, n, record, batched)(params, trial_state, trial_pairs)
+    if not _bits(out.errors) & ErrorCode.SLOT_OVERFLOW:
+        return live_extent(out)
     return window
 
 

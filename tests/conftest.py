@@ -5,12 +5,19 @@
   dtype taken from the state or the options.
 * Strict dtype promotion (as in equinox/diffrax) turns accidental float32/float64 mixing
   into an error instead of a silent up-cast.
+* XLA compiles at optimisation level 0 (compile time is most of the suite's time).
 """
 import os
 
 import tempfile  # noqa: E402
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# The suite compiles a few hundred distinct steps and runs each briefly: XLA's CPU backend at
+# optimisation level 0 compiles them ~1.5x faster (a shatter test with breakage: 129 -> 83 s
+# on 2 cores) for slower code the tests hardly run.  The programs are the same; only the
+# LLVM passes differ (set before JAX starts its backend; the commands the tests start inherit
+# it).  Benchmarks and the command line keep XLA's default.
+os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0")
 # The suite (and the command lines it starts) caches pattern libraries and compiled steps in a
 # folder of its own, never in the user's cache.
 _CACHE = tempfile.mkdtemp(prefix="jaxbreak-test-cache-")

@@ -36,7 +36,8 @@ from jaxbreak.physics.planes import plane_reach
 
 __all__ = ["PairState", "allocate_pairs", "reallocate_pairs", "overflowed", "broad_phase", "pair_entries",
            "wall_capacity_for", "pair_capacity_for", "pair_capacities_for", "resize_pairs", "move_springs",
-           "move_history", "candidate_pairs", "shrink_if_slack", "shrink_classes", "chunk_start"]
+           "move_history", "candidate_pairs", "shrink_if_slack", "shrink_classes", "chunk_start",
+           "peak_class_capacities"]
 
 
 @jax.tree_util.register_dataclass
@@ -91,7 +92,7 @@ def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=No
       max_neighbors, cell_capacity: neighbour-list sizes (default: measured, x multiplier).
       active_capacity: length M of the compacted list of candidate pairs whose bounding
         spheres overlap, the only pairs the narrow phase evaluates; "auto": the larger of
-        N/4 (N alive particles) and ``capacity_multiplier`` x the current count (at most C K); None: evaluate all
+        N/4 (N alive particles), 8 and ``capacity_multiplier`` x the current count (at most C K); None: evaluate all
         C K candidates (no compaction).  Overflow sets ``CONTACT_OVERFLOW`` (the runner
         re-allocates and re-runs the chunk).
       candidate_capacity: length L of the list's real pairs compacted at each build
@@ -101,7 +102,7 @@ def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=No
         capacity): C K.  Overflow sets ``CANDIDATE_OVERFLOW`` (the runner re-allocates and
         re-runs the chunk).
       wall_capacity: length M_w of the particle-plane list rebuilt with the neighbour list
-        (entries within reach of a plane + skin/2); "auto": the larger of N/8 and
+        (entries within reach of a plane + skin/2); "auto": the larger of N/8, 8 and
         ``capacity_multiplier`` x the current count; None: the wall stage selects its
         entries itself every step.  Overflow sets ``WALL_LIST_OVERFLOW``.
       cell_size: the grid's cell [m] (``neighbors.allocate``); None: the largest pair reach
@@ -126,8 +127,10 @@ def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=No
     n_real = int(jnp.sum(nbrs.idx < C))
     # floors follow the live particles, not the capacity: spare slots change nothing
     n_live = max(int(np.sum(np.asarray(state.alive))), 1)
+    # and at least 8 entries: a small scene whose particles come together (a landing charge)
+    # then does not re-run its first chunk for a list of one or two entries (a compile each)
     active_capacity = resolve_capacity(active_capacity, "active_capacity", lambda: max(
-        math.ceil(n_live / 4), math.ceil(capacity_multiplier * count()), 1))
+        math.ceil(n_live / 4), math.ceil(capacity_multiplier * count()), _MIN_LIST))
     candidate_capacity = resolve_capacity(candidate_capacity, "candidate_capacity", lambda: max(
         n_live, math.ceil(capacity_multiplier * n_real), 1))
     L = C * K if candidate_capacity is None or active_capacity is None else min(candidate_capacity, C * K)
@@ -140,7 +143,7 @@ def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=No
                                             0.5 * nbrs.config.skin)))
     # validated even without planes: a bad option is an error, not ignored
     wall_capacity = resolve_capacity(wall_capacity, "wall_capacity", lambda: max(
-        math.ceil(n_live / 8), math.ceil(capacity_multiplier * reach()), 1) if P else None)
+        math.ceil(n_live / 8), math.ceil(capacity_multiplier * reach()), _MIN_LIST) if P else None)
     wall_slots = None if not (P and wall_capacity) else jnp.full((min(wall_capacity, C * P),), C * P, jnp.int32)
     buckets = scene._pair_buckets()[0]
     if separation_cache is None:
@@ -240,7 +243,7 @@ def shrink_if_slack(pstate: PairState, n_live: int, *, multiplier: float = 1.5) 
     most half as long sized for what the last chunk needed, else None (neither).  The new
     lengths are what :func:`allocate_pairs` gives on "auto": ``multiplier`` x the need
     (``max_active``, ``max_candidates``, counted since the chunk's start, and the
-    candidates now), at least N/4 and N (``n_live`` alive particles).
+    candidates now), at least N/4 (and 8) and N (``n_live`` alive particles).
 
     For the flight after a burst: a breaking charge sizes its lists for the burst of new
     fragment pairs (the 160-particle charge: 104 940 active pairs and 221 615 candidates)
@@ -260,7 +263,7 @@ def shrink_if_slack(pstate: PairState, n_live: int, *, multiplier: float = 1.5) 
     need_a = int(pstate.max_active)
     new_l = max(math.ceil(multiplier * need_c), n_live, 1)
     new_l = new_l if 2 * new_l <= L else L
-    new_m = min(max(math.ceil(multiplier * need_a), math.ceil(n_live / 4), 1), new_l)
+    new_m = min(max(math.ceil(multiplier * need_a), math.ceil(n_live / 4), _MIN_LIST), new_l)
     new_m = new_m if 2 * new_m <= M or M > new_l else M   # never longer than the candidates
     if new_l == L and new_m == M:
         return None
@@ -299,6 +302,26 @@ def shrink_classes(cfg, pstate: PairState, n_live: int, *, multiplier: float = 1
     if pair == tuple(cfg.pair_capacity) and sat == (None if cfg.sat_capacity is None else tuple(cfg.sat_capacity)):
         return None
     return dataclasses.replace(cfg, pair_capacity=pair, sat_capacity=sat)
+
+
+#: the shortest "auto" active-pair and particle-plane lists (entries; capped at their tables)
+_MIN_LIST = 8
+
+
+def peak_class_capacities(cfg, pstate: PairState, n_live: int, *, multiplier: float = 1.5):
+    """Host: ``(pair_capacity, sat_capacity)`` sized as :func:`pair_capacities_for` sizes
+    them, from the most pairs each class (and its full SAT) had in one step of the chunk
+    (``PairState.max_class``) instead of the chunk's end: after an overflow, what the re-run
+    needs at the burst's peak (fragments have flown apart by the chunk's end, so sizing from
+    the end alone re-ran a breaking chunk once per doubling).  A class that overflowed
+    counted all its pairs; its full-SAT count then covers only the pairs its list held (a
+    lower bound).  None without the counts."""
+    if pstate is None or pstate.max_class is None or cfg.pair_capacity is None:
+        return None
+    most = np.asarray(pstate.max_class).reshape(-1, 2, len(cfg.pair_buckets)).max(0)
+    n_live = max(int(n_live), 1)
+    return (_class_capacities(most[0], n_live, 16, multiplier),
+            None if cfg.sat_capacity is None else _class_capacities(most[1], n_live, 64, multiplier))
 
 
 def chunk_start(pstate: PairState | None) -> PairState | None:
