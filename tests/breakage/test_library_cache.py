@@ -326,7 +326,7 @@ def test_compilation_cache_folder_from_env(tmp_path):
     folder = tmp_path / "xla"
     r, _, configured, min_time = _enable_in_subprocess({"JAXBREAK_COMPILE_CACHE_DIR": str(folder)}, tmp_path)
     assert r == str(folder) == configured and folder.is_dir()
-    assert min_time == 0.5
+    assert min_time == 0.0      # every program is cached, the small host-side ones too
 
 
 def test_compilation_cache_default_folder(tmp_path):
