@@ -420,8 +420,9 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
                               (ErrorCode.SAT_OVERFLOW, "sat_capacity", 1)):
             if (new_bits & bit) and getattr(cfg, field) is not None:
                 # a size class's list (candidates; those the facing faces leave) was too short:
-                # size every class for 1.5 x the chunk's end (fragments keep appearing; a re-run
-                # costs a compile and a chunk), at least doubling the one that overflowed
+                # size every class for 1.5 x the chunk's end and its peak step (fragments keep
+                # appearing; a re-run costs a compile and a chunk), at least doubling the one
+                # that overflowed (_class_needs)
                 if needed is None:   # one pass over the pairs sizes both lists
                     needed = _class_needs(cfg, params, new_state, new_pairs, new_pairs)
                 cfg = dataclasses.replace(cfg, **{field: _grown_capacity(getattr(cfg, field), needed[k])})

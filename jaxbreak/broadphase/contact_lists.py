@@ -286,19 +286,12 @@ def shrink_classes(cfg, pstate: PairState, n_live: int, *, multiplier: float = 1
     (25 -> 15 ms a step).  A class list holds its pairs first, then padding: the cut drops
     padding only (the same contacts; forces to rounding, as XLA may sum arrays of another
     length in another order)."""
-    if pstate is None or pstate.max_class is None or cfg.pair_capacity is None:
+    sized = peak_class_capacities(cfg, pstate, n_live, multiplier=multiplier)
+    if sized is None:
         return None
-
-    most = np.asarray(pstate.max_class)
-    n_live = max(int(n_live), 1)
-
-    def cut(old, need, share):
-        new = _class_capacities(need, n_live, share, multiplier)
-        return tuple(n if 2 * n <= o else o for n, o in zip(new, old))
-
-    pair = cut(cfg.pair_capacity, most[0], 16)
-    sat = None if cfg.sat_capacity is None else tuple(
-        min(a, b) for a, b in zip(cut(cfg.sat_capacity, most[1], 64), pair))
+    cut = lambda new, old: tuple(n if 2 * n <= o else o for n, o in zip(new, old))
+    pair = cut(sized[0], cfg.pair_capacity)
+    sat = None if cfg.sat_capacity is None else tuple(min(a, b) for a, b in zip(cut(sized[1], cfg.sat_capacity), pair))
     if pair == tuple(cfg.pair_capacity) and sat == (None if cfg.sat_capacity is None else tuple(cfg.sat_capacity)):
         return None
     return dataclasses.replace(cfg, pair_capacity=pair, sat_capacity=sat)
