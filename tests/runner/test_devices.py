@@ -20,11 +20,18 @@ import pytest
 HERE = pathlib.Path(__file__).resolve().parent
 
 
+def _subprocess_env():
+    """The suite's environment for a case script, less any device count in ``XLA_FLAGS``
+    (the script sets its own); the suite's other XLA flags (optimisation level 0) stay."""
+    flags = [f for f in os.environ.get("XLA_FLAGS", "").split()
+             if not f.startswith("--xla_force_host_platform_device_count")]
+    return dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS=" ".join(flags))
+
+
 @pytest.fixture(scope="module")
 def cases(tmp_path_factory):
     out = tmp_path_factory.mktemp("devices")
-    env = dict(os.environ, JAX_PLATFORMS="cpu")
-    env.pop("XLA_FLAGS", None)
+    env = _subprocess_env()
     res = subprocess.run([sys.executable, str(HERE / "devices_cases.py"), str(out)], capture_output=True,
                          text=True, env=env, timeout=900)
     assert res.returncode == 0, res.stderr[-3000:]
@@ -146,8 +153,7 @@ def test_two_processes_on_one_machine(cases, tmp_path):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    env = dict(os.environ, JAX_PLATFORMS="cpu")
-    env.pop("XLA_FLAGS", None)
+    env = _subprocess_env()
     procs = [subprocess.Popen([sys.executable, str(HERE / "devices_multihost.py"), str(i), str(port), str(tmp_path)],
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env) for i in range(2)]
     outs = [p.communicate(timeout=600) for p in procs]
