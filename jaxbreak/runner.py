@@ -95,13 +95,19 @@ def _compiled_chunk(cfg: StepConfig, n: int, record: Callable, batched: bool = F
 
 
 def run_steps(cfg: StepConfig, params: SceneParams, state: ParticleState, n_steps: int, *,
-              pairs=None, record: Callable = default_record, nbrs=None):
+              pairs=None, record: Callable = default_record, nbrs=None, compiler_options: dict | None = None):
     """Jitted scan of ``n_steps`` (no checks): returns (state, pairs, records). Differentiable.
 
     ``pairs``: the :class:`~jaxbreak.broadphase.contact_lists.PairState` of a scene with
-    particle contacts (``nbrs`` is its old name)."""
+    particle contacts (``nbrs`` is its old name).  ``compiler_options``: XLA options for
+    this chunk's compile (ahead of time, not differentiable then), e.g.
+    ``{"xla_backend_optimization_level": 1}`` where the process compiles at level 0 (the
+    test suite) but the chunk runs long enough for faster code to pay."""
     if pairs is None:
         pairs = nbrs
+    if compiler_options is not None:
+        args = (params, state, pairs)
+        return _executable(cfg, int(n_steps), record, False, args, {}, compiler_options)(*args)
     return _compiled_chunk(cfg, int(n_steps), record)(params, state, pairs)
 
 
@@ -118,17 +124,22 @@ def clear_compiled() -> None:
     _compiled_chunk.cache_clear()
 
 
-def _executable(cfg, n, record, batched, args, timings):
+def _executable(cfg, n, record, batched, args, timings, compiler_options: dict | None = None):
     """The compiled chunk for these static settings and argument shapes (compiled ahead of
-    time, so that compile and run times are told apart)."""
+    time, so that compile and run times are told apart); ``compiler_options``: XLA
+    options of this compile (part of the key)."""
     leaves, tree = jax.tree_util.tree_flatten(args)
-    key = (cfg, n, record, batched, tree, tuple((x.shape, str(x.dtype), getattr(x, "sharding", None)) for x in leaves))
+    extra = tuple(sorted((compiler_options or {}).items()))
+    key = (cfg, n, record, batched, tree, tuple((x.shape, str(x.dtype), getattr(x, "sharding", None)) for x in leaves),
+           extra)
     exe = _EXECUTABLES.get(key)
     if exe is None:
         note(f"compiling the step ({args[1].capacity} slots{', replicates vmapped' if batched else ''}, "
              f"chunks of {n} steps) ...")
         t0 = time.perf_counter()
         options = batch_compiler_options() if batched else None   # member results independent of R
+        if compiler_options:
+            options = {**(options or {}), **compiler_options}
         exe = _compiled_chunk(cfg, n, record, batched).lower(*args).compile(options)
         timings["compile_s"] = timings.get("compile_s", 0.0) + time.perf_counter() - t0
         timings["compiles"] = timings.get("compiles", 0) + 1
