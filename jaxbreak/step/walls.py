@@ -37,6 +37,8 @@ def _plane_entries_response(cfg, params, state, geo, part, plane, flat, vertices
     depth, normal, point = plane_contacts(walls, plane, pos, radius, is_sphere, vertices, n_vertices)
     point = sphere_contact_point(point, pos, radius, is_sphere, depth, normal, params.pairs.overlap_share[mat_w, mat_p])
     depth = jnp.where(take(state.alive), depth, -1)
+    if walls.gated:   # an open gate is gone: no contact (its springs end)
+        depth = jnp.where(state.time < walls.plane_opens_at[plane], depth, -1)
     spring = pad_row(state.wall_spring[:, :P].reshape(C * P, 3))[flat]
     vel, omega = take(state.velocity), take(state.angular_velocity)
     r = respond(cfg.law, params.pairs, mat_w, mat_p, depth, normal, point,
@@ -145,6 +147,8 @@ def mesh_stage(cfg, params, state, geo, select=None, seen=None):
     point = sphere_contact_point(point, state.position[:, None, :], geo.radius[:, None], geo.is_sphere[:, None],
                                  depth, normal, share)
     depth = jnp.where(state.alive[:, None], depth, -1)
+    if walls.gated:
+        depth = jnp.where(state.time < walls.patch_opens_at[None, :], depth, -1)
     m_eff = jnp.broadcast_to(state.mass[:, None], depth.shape)
     r_eff = jnp.broadcast_to(geo.radius[:, None], depth.shape)
     r = respond(cfg.law, params.pairs, walls.patch_material[None, :], state.material_id[:, None], depth, normal,

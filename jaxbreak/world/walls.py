@@ -6,6 +6,10 @@ stiffness does not depend on how many vertices of a polyhedron touch it.  A tria
 split on load into planar patches (trimesh facets: connected coplanar triangles); each patch
 is one wall, and within a patch the deepest triangle contact is used.  Walls are static in
 space; their ``velocity`` only enters the relative velocity at the contact (belt surfaces).
+
+A wall made with ``opens_at=T`` is a **gate** (a flap, a silo gate): from the time T [s] on it
+is gone (no contact; its contact springs end, every other contact keeps its history).  A
+scene without gates traces no gate test (``WallTable.gated`` is static).
 """
 from __future__ import annotations
 
@@ -40,6 +44,16 @@ class Wall:
     half_extents: tuple = (np.inf, np.inf)
     triangles: np.ndarray | None = None
     velocity: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
+    opens_at: float = np.inf     # [s] a gate: gone from this time on (inf: always there)
+
+
+def _opens_at(value):
+    if value is None:
+        return np.inf
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+            or not np.isfinite(value) or value < 0:
+        raise ValueError(f"opens_at must be a time >= 0 [s] (or None: never opens), got {value!r}")
+    return float(value)
 
 
 def _unit(v, name):
@@ -58,20 +72,23 @@ def _tangential(velocity, normal, name):
     return vel
 
 
-def plane(point, normal, *, material: int = 0, velocity=(0, 0, 0), name: str = "plane") -> Wall:
-    """An infinite plane through ``point`` [m] with unit ``normal`` pointing into the free side."""
+def plane(point, normal, *, material: int = 0, velocity=(0, 0, 0), name: str = "plane",
+          opens_at: float | None = None) -> Wall:
+    """An infinite plane through ``point`` [m] with unit ``normal`` pointing into the free side
+    (``opens_at``: a gate, gone from that time [s] on)."""
     n = _unit(normal, "normal")
     p = np.asarray(point, np.float64).reshape(3)
     u = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
     u /= np.linalg.norm(u)
     return Wall("plane", int(material), name, p, n, u, np.cross(n, u), (np.inf, np.inf), None,
-                _tangential(velocity, n, "velocity"))
+                _tangential(velocity, n, "velocity"), _opens_at(opens_at))
 
 
 def rectangle(center, normal, u_axis, half_extents, *, material: int = 0, velocity=(0, 0, 0),
-              name: str = "rectangle") -> Wall:
+              name: str = "rectangle", opens_at: float | None = None) -> Wall:
     """A bounded one-sided rectangle: contacts whose point projects outside, and particles
-    whose centroid is behind it, are ignored (a belt seen from below does not push)."""
+    whose centroid is behind it, are ignored (a belt seen from below does not push).
+    ``opens_at``: a gate, gone from that time [s] on."""
     n = _unit(normal, "normal")
     u = np.asarray(u_axis, np.float64) - (np.asarray(u_axis, np.float64) @ n) * n
     u = _unit(u, "u_axis (must not be parallel to normal)")
@@ -79,7 +96,7 @@ def rectangle(center, normal, u_axis, half_extents, *, material: int = 0, veloci
     if len(he) != 2 or min(he) <= 0:
         raise ValueError(f"half_extents must be two positive lengths, got {half_extents}")
     return Wall("plane", int(material), name, np.asarray(center, np.float64).reshape(3), n, u, np.cross(n, u),
-                he, None, _tangential(velocity, n, "velocity"))
+                he, None, _tangential(velocity, n, "velocity"), _opens_at(opens_at))
 
 
 def box_walls(lower, upper, *, material: int = 0, floor_only: bool = False, top: bool = False) -> list[Wall]:
@@ -95,15 +112,16 @@ def box_walls(lower, upper, *, material: int = 0, floor_only: bool = False, top:
 
 
 def mesh_walls(source, *, material: int = 0, velocity=(0, 0, 0), name: str | None = None,
-               flip: bool = False) -> list[Wall]:
+               flip: bool = False, opens_at: float | None = None) -> list[Wall]:
     """Walls from a triangle mesh (STL/OBJ/... via trimesh, or a trimesh object).
 
     The mesh is split into planar patches (one wall each).  Triangle normals (their winding)
     give the side particles are on; ``flip`` reverses them (e.g. for the inside of a closed
-    box mesh).
+    box mesh).  ``opens_at``: the whole mesh is a gate, gone from that time [s] on.
     """
     import trimesh
 
+    opens_at = _opens_at(opens_at)
     if isinstance(source, (str, os.PathLike)):
         what = f"wall mesh file {os.fspath(source)!r}"
         if not os.path.isfile(source):
@@ -144,7 +162,8 @@ def mesh_walls(source, *, material: int = 0, velocity=(0, 0, 0), name: str | Non
         n = np.cross(t[0, 1] - t[0, 0], t[0, 2] - t[0, 0])
         n = n / np.linalg.norm(n)
         walls.append(Wall("mesh", int(material), f"{name}_{k}", t[0, 0], n, triangles=t,
-                          velocity=_tangential(velocity, n, "velocity") if len(g) > 0 else np.zeros(3)))
+                          velocity=_tangential(velocity, n, "velocity") if len(g) > 0 else np.zeros(3),
+                          opens_at=opens_at))
     return walls
 
 
@@ -158,6 +177,8 @@ class WallTable:
     is a free rim that gives edge and corner contacts (False where coplanar rectangles
     continue the face past it: a seam of a tiled floor, handled by the neighbour).  mesh: triangles (T, 3, 3), owner (T,) patch index in [0, Q), normal (Q, 3),
     velocity (Q, 3), material (Q,).  Wall index w < P is a plane, else patch w - P.
+    ``plane_opens_at`` (P,), ``patch_opens_at`` (Q,): the time [s] each gate opens (inf:
+    not a gate); read only where ``gated``.
     """
 
     plane_point: jax.Array
@@ -173,9 +194,13 @@ class WallTable:
     patch_normal: jax.Array
     patch_velocity: jax.Array
     patch_material: jax.Array
+    plane_opens_at: jax.Array
+    patch_opens_at: jax.Array
     #: static: whether any plane is a bounded rectangle (else the plane stage skips the
     #: bounds, edges and seams at trace time)
     bounded: bool = dataclasses.field(default=True, metadata=dict(static=True))
+    #: static: whether any wall is a gate (else no gate test is traced)
+    gated: bool = dataclasses.field(default=False, metadata=dict(static=True))
 
     @property
     def n_planes(self) -> int:
@@ -245,4 +270,7 @@ def build_wall_table(walls: Sequence[Wall], *, dtype="float32") -> WallTable:
         patch_normal=arr([w.normal for w in patches], (-1, 3)),
         patch_velocity=arr([w.velocity for w in patches], (-1, 3)),
         patch_material=jnp.asarray(np.array([w.material for w in patches], np.int32).reshape(-1), jnp.int32),
+        plane_opens_at=arr([w.opens_at for w in planes], (-1,)),
+        patch_opens_at=arr([w.opens_at for w in patches], (-1,)),
+        gated=any(np.isfinite(w.opens_at) for w in walls),
     )
