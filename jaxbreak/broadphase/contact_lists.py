@@ -144,6 +144,10 @@ def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=No
     # validated even without planes: a bad option is an error, not ignored
     wall_capacity = resolve_capacity(wall_capacity, "wall_capacity", lambda: max(
         math.ceil(n_live / 8), math.ceil(capacity_multiplier * reach()), _MIN_LIST) if P else None)
+    if params.walls is not None and params.walls.moving:
+        # a list selected at a build would miss a wall that moved since: with moving walls
+        # the plane stage evaluates its entries every step
+        wall_capacity = None
     wall_slots = None if not (P and wall_capacity) else jnp.full((min(wall_capacity, C * P),), C * P, jnp.int32)
     buckets = scene._pair_buckets()[0]
     if separation_cache is None:

@@ -2,6 +2,7 @@
 
 One step (leapfrog / symplectic Euler, as LIGGGHTS' velocity Verlet with one force call):
 
+0. moving walls placed at time t_n (if any moves)
 1. geometry of the particles at x_n (rotations, world vertices)
 2. broad phase: rebuild the contact lists if a particle moved more than skin/2 (if declared)
 3. contact forces and torques at (x_n, v_{n-1/2}): walls, then particle pairs
@@ -17,6 +18,7 @@ Each stage is switched on or off at trace time by :class:`~jaxbreak.world.scene.
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import Callable
 
 import jax
@@ -32,6 +34,7 @@ from jaxbreak.step.impacts import attribute_breakage
 from jaxbreak.step.integrate import gravity_stage, integrate_stage
 from jaxbreak.step.pairs import pair_stage
 from jaxbreak.step.walls import wall_stage
+from jaxbreak.world.walls import walls_at
 
 __all__ = ["make_step"]
 
@@ -49,6 +52,8 @@ def make_step(cfg, contacts: ContactSelection | None = None) -> Callable:
     e = cfg.effects
 
     def step(params, state, pairs=None):
+        if params.walls is not None and params.walls.moving:
+            params = dataclasses.replace(params, walls=walls_at(params.walls, state.time))
         # each stage in a named scope: profiles (jax.profiler) and HLO op names say which stage
         with jax.named_scope("geometry"):
             geo = particle_geometry(cfg, params, state)

@@ -103,7 +103,7 @@ def plane_stage(cfg, params, state, geo, wall_list=None, select=None):
     contacts of the particles of ``select`` (:class:`~jaxbreak.step.contacts.ContactSelection`),
     None without it; the last pair feeds the impact statistics (unused, the compiler removes it).
     """
-    if cfg.vertex_buckets is not None and wall_list is None:
+    if cfg.vertex_buckets is not None and wall_list is None and cfg.wall_capacity is not None:
         return bucketed_plane_stage(cfg, params, state, geo, select)
     walls = params.walls
     C, P = state.capacity, cfg.n_planes

@@ -4,8 +4,14 @@ tangential surface velocity (a conveyor belt).
 Every wall gives at most ONE contact per particle (depth, normal, point), so the contact
 stiffness does not depend on how many vertices of a polyhedron touch it.  A triangle mesh is
 split on load into planar patches (trimesh facets: connected coplanar triangles); each patch
-is one wall, and within a patch the deepest triangle contact is used.  Walls are static in
-space; their ``velocity`` only enters the relative velocity at the contact (belt surfaces).
+is one wall, and within a patch the deepest triangle contact is used.  A wall's ``velocity``
+is a surface velocity: it only enters the relative velocity at the contact (belt surfaces);
+the wall itself stays where it is unless it has a ``translation``.
+
+A wall made with ``translation=(vx, vy, vz)`` **moves** as a rigid body with that constant
+velocity [m/s] from its given position at t = 0 (a piston, a lifting plate, a moving baffle):
+the step places it at ``point + translation t`` (:func:`walls_at`) and its contacts see the
+translation in the relative velocity (on top of a belt's surface ``velocity``).
 
 A wall made with ``opens_at=T`` is a **gate** (a flap, a silo gate): from the time T [s] on it
 is gone (no contact; its contact springs end, every other contact keeps its history).  A
@@ -22,7 +28,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["Wall", "plane", "rectangle", "mesh_walls", "box_walls", "WallTable", "build_wall_table", "open_edges"]
+__all__ = ["Wall", "plane", "rectangle", "mesh_walls", "box_walls", "WallTable", "build_wall_table", "open_edges",
+           "walls_at"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -45,6 +52,17 @@ class Wall:
     triangles: np.ndarray | None = None
     velocity: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))
     opens_at: float = np.inf     # [s] a gate: gone from this time on (inf: always there)
+    translation: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))   # [m/s] rigid motion
+
+
+def _translation(value):
+    try:
+        t = np.asarray(value, np.float64).reshape(3)
+    except (TypeError, ValueError):
+        raise ValueError(f"translation must be a velocity 3-vector [m/s], got {value!r}") from None
+    if not np.all(np.isfinite(t)):
+        raise ValueError(f"translation must be finite, got {value!r}")
+    return t
 
 
 def _opens_at(value):
@@ -73,22 +91,25 @@ def _tangential(velocity, normal, name):
 
 
 def plane(point, normal, *, material: int = 0, velocity=(0, 0, 0), name: str = "plane",
-          opens_at: float | None = None) -> Wall:
-    """An infinite plane through ``point`` [m] with unit ``normal`` pointing into the free side
-    (``opens_at``: a gate, gone from that time [s] on)."""
+          opens_at: float | None = None, translation=(0, 0, 0)) -> Wall:
+    """An infinite plane through ``point`` [m] (at t = 0) with unit ``normal`` pointing into
+    the free side (``opens_at``: a gate, gone from that time [s] on; ``translation``: it
+    moves with this velocity [m/s])."""
     n = _unit(normal, "normal")
     p = np.asarray(point, np.float64).reshape(3)
     u = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
     u /= np.linalg.norm(u)
     return Wall("plane", int(material), name, p, n, u, np.cross(n, u), (np.inf, np.inf), None,
-                _tangential(velocity, n, "velocity"), _opens_at(opens_at))
+                _tangential(velocity, n, "velocity"), _opens_at(opens_at),
+                _translation(translation))
 
 
 def rectangle(center, normal, u_axis, half_extents, *, material: int = 0, velocity=(0, 0, 0),
-              name: str = "rectangle", opens_at: float | None = None) -> Wall:
+              name: str = "rectangle", opens_at: float | None = None, translation=(0, 0, 0)) -> Wall:
     """A bounded one-sided rectangle: contacts whose point projects outside, and particles
     whose centroid is behind it, are ignored (a belt seen from below does not push).
-    ``opens_at``: a gate, gone from that time [s] on."""
+    ``opens_at``: a gate, gone from that time [s] on; ``translation``: it moves with this
+    velocity [m/s] (``center`` is its place at t = 0)."""
     n = _unit(normal, "normal")
     u = np.asarray(u_axis, np.float64) - (np.asarray(u_axis, np.float64) @ n) * n
     u = _unit(u, "u_axis (must not be parallel to normal)")
@@ -96,7 +117,8 @@ def rectangle(center, normal, u_axis, half_extents, *, material: int = 0, veloci
     if len(he) != 2 or min(he) <= 0:
         raise ValueError(f"half_extents must be two positive lengths, got {half_extents}")
     return Wall("plane", int(material), name, np.asarray(center, np.float64).reshape(3), n, u, np.cross(n, u),
-                he, None, _tangential(velocity, n, "velocity"), _opens_at(opens_at))
+                he, None, _tangential(velocity, n, "velocity"), _opens_at(opens_at),
+                _translation(translation))
 
 
 def box_walls(lower, upper, *, material: int = 0, floor_only: bool = False, top: bool = False) -> list[Wall]:
@@ -112,16 +134,17 @@ def box_walls(lower, upper, *, material: int = 0, floor_only: bool = False, top:
 
 
 def mesh_walls(source, *, material: int = 0, velocity=(0, 0, 0), name: str | None = None,
-               flip: bool = False, opens_at: float | None = None) -> list[Wall]:
+               flip: bool = False, opens_at: float | None = None, translation=(0, 0, 0)) -> list[Wall]:
     """Walls from a triangle mesh (STL/OBJ/... via trimesh, or a trimesh object).
 
     The mesh is split into planar patches (one wall each).  Triangle normals (their winding)
     give the side particles are on; ``flip`` reverses them (e.g. for the inside of a closed
-    box mesh).  ``opens_at``: the whole mesh is a gate, gone from that time [s] on.
+    box mesh).  ``opens_at``: the whole mesh is a gate, gone from that time [s] on;
+    ``translation``: the whole mesh moves with this velocity [m/s] from where it is at t = 0.
     """
     import trimesh
 
-    opens_at = _opens_at(opens_at)
+    opens_at, translation = _opens_at(opens_at), _translation(translation)
     if isinstance(source, (str, os.PathLike)):
         what = f"wall mesh file {os.fspath(source)!r}"
         if not os.path.isfile(source):
@@ -163,7 +186,7 @@ def mesh_walls(source, *, material: int = 0, velocity=(0, 0, 0), name: str | Non
         n = n / np.linalg.norm(n)
         walls.append(Wall("mesh", int(material), f"{name}_{k}", t[0, 0], n, triangles=t,
                           velocity=_tangential(velocity, n, "velocity") if len(g) > 0 else np.zeros(3),
-                          opens_at=opens_at))
+                          opens_at=opens_at, translation=translation))
     return walls
 
 
@@ -178,7 +201,9 @@ class WallTable:
     continue the face past it: a seam of a tiled floor, handled by the neighbour).  mesh: triangles (T, 3, 3), owner (T,) patch index in [0, Q), normal (Q, 3),
     velocity (Q, 3), material (Q,).  Wall index w < P is a plane, else patch w - P.
     ``plane_opens_at`` (P,), ``patch_opens_at`` (Q,): the time [s] each gate opens (inf:
-    not a gate); read only where ``gated``.
+    not a gate); read only where ``gated``.  ``plane_translation`` (P, 3),
+    ``patch_translation`` (Q, 3): each wall's rigid velocity [m/s]; the positions above are
+    those at t = 0 (:func:`walls_at` gives the table at time t); read only where ``moving``.
     """
 
     plane_point: jax.Array
@@ -196,11 +221,15 @@ class WallTable:
     patch_material: jax.Array
     plane_opens_at: jax.Array
     patch_opens_at: jax.Array
+    plane_translation: jax.Array
+    patch_translation: jax.Array
     #: static: whether any plane is a bounded rectangle (else the plane stage skips the
     #: bounds, edges and seams at trace time)
     bounded: bool = dataclasses.field(default=True, metadata=dict(static=True))
     #: static: whether any wall is a gate (else no gate test is traced)
     gated: bool = dataclasses.field(default=False, metadata=dict(static=True))
+    #: static: whether any wall moves (else the walls stay where they are, nothing traced)
+    moving: bool = dataclasses.field(default=False, metadata=dict(static=True))
 
     @property
     def n_planes(self) -> int:
@@ -273,4 +302,21 @@ def build_wall_table(walls: Sequence[Wall], *, dtype="float32") -> WallTable:
         plane_opens_at=arr([w.opens_at for w in planes], (-1,)),
         patch_opens_at=arr([w.opens_at for w in patches], (-1,)),
         gated=any(np.isfinite(w.opens_at) for w in walls),
+        plane_translation=arr([w.translation for w in planes], (-1, 3)),
+        patch_translation=arr([w.translation for w in patches], (-1, 3)),
+        moving=any(np.any(w.translation != 0) for w in walls),
     )
+
+
+def walls_at(walls: WallTable, time) -> WallTable:
+    """The table at time ``time`` [s]: moving walls placed at ``point + translation t``
+    (triangles likewise) and their contact velocity the surface velocity plus the
+    translation; a table without moving walls is returned as it is."""
+    if not walls.moving:
+        return walls
+    t = jnp.asarray(time, walls.plane_point.dtype)
+    shift = walls.patch_translation[walls.tri_owner] * t
+    return dataclasses.replace(
+        walls, plane_point=walls.plane_point + walls.plane_translation * t,
+        plane_velocity=walls.plane_velocity + walls.plane_translation,
+        tri=walls.tri + shift[:, None, :], patch_velocity=walls.patch_velocity + walls.patch_translation)
