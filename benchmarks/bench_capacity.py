@@ -184,7 +184,7 @@ def part_c(shatter_timeout, only=None):
             continue
         for temp in ("cold", "warm"):
             cold = rows.get(("shatter", "cold"), {})
-            if name == "shatter" and temp == "warm" and (cold.get("timeout") or cold.get("wall_s", 0) > 600):
+            if name == "shatter" and temp == "warm" and (cold.get("timeout") or cold.get("wall_s", 0) > 1200):
                 continue   # stopped, or so long that the compile a warm cache saves is a small part
             if temp == "cold" and name != "impact25 --replicates 40":
                 import shutil
