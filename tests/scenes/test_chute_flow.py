@@ -111,6 +111,8 @@ def test_chute_command_json_summary(tmp_path):
                 "n_breakage_events", "wall_impacts"):
         assert key in out, key
     assert out["mass_fed_kg"] > 0 and out["levels"] == 2
+    # where the time went: host-side pattern work, XLA compiles, the chunks, the host between them
+    assert all(out[k] >= 0 for k in ("patterns_s", "compile_s", "run_s", "host_s")) and out["compile_s"] > 0
     assert abs(out["mass_fed_kg"] - out["mass_out_kg"] - out["mass_in_domain_kg"]) <= 1e-6 * out["mass_fed_kg"]
     assert list(out["psd_outlet"]) == ["40-50", "25-40", "16-25", "10-16", "6-10", "0-6"]
     wall = out["wall_impacts"]["baffle"]
