@@ -416,7 +416,7 @@ def run_chute(opts: ChuteOptions, *, output: str | None = None, png: str | None 
                "kinetic_energy_final_J": float(res.records["kinetic_energy"][-1]),
                "capacity": final.capacity, "initial_capacity": initial, "capacity_reallocations": res.reallocations,
                "n_walls": len(scene.walls), "patterns_s": patterns_s, "compile_s": res.timings["compile_s"],
-               "run_s": res.timings["run_s"], "host_s": res.timings.get("host_s", 0.0),
+               "run_s": res.timings["run_s"], "host_s": res.timings["host_s"],
                "compiles": res.timings["compiles"]}
     if output is not None:
         from jaxbreak.io.results import write_result

@@ -244,7 +244,7 @@ def run_impact(opts: ImpactOptions, *, library=None, return_states: bool = False
         "dtype": opts.dtype, "levels": opts.levels, "devices": res.devices, "resolution": opts.resolution,
         "dt_scale": opts.dt_scale, **preset_summary("impact25", opts.accuracy),
         "patterns_s": patterns_s, "pattern_cache": scene.pattern_cache, "compile_s": res.timings["compile_s"], "run_s": res.timings["run_s"],
-        "host_s": res.timings.get("host_s", 0.0), "compiles": res.timings["compiles"],
+        "host_s": res.timings["host_s"], "compiles": res.timings["compiles"],
         "breakage_delay_steps": opts.delay, "stiffness_N_per_m": opts.stiffness,
         "force_law": {"A": model.force_law_A, "b": model.force_law_b, "source": source},
         "model_provenance": model.provenance,

@@ -180,7 +180,7 @@ def run_shatter(opts: ShatterOptions, *, output: str | None = None, png: str | N
                    restart=restart, **kw)
     summary.update(capacity=res.state.capacity, initial_capacity=initial, capacity_reallocations=res.reallocations,
                    patterns_s=patterns_s, compile_s=res.timings["compile_s"], run_s=res.timings["run_s"],
-                   host_s=res.timings.get("host_s", 0.0),
+                   host_s=res.timings["host_s"],
                    compiles=res.timings["compiles"],
                    neighbour_list_builds=None if res.pairs is None else int(res.pairs.nbrs.build_count))
     final = res.state
