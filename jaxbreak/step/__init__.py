@@ -52,7 +52,7 @@ def make_step(cfg, contacts: ContactSelection | None = None) -> Callable:
     e = cfg.effects
 
     def step(params, state, pairs=None):
-        if params.walls is not None and params.walls.moving:
+        if params.walls is not None:   # moving walls at t_n (walls_at traces nothing without them)
             params = dataclasses.replace(params, walls=walls_at(params.walls, state.time))
         # each stage in a named scope: profiles (jax.profiler) and HLO op names say which stage
         with jax.named_scope("geometry"):
