@@ -13,7 +13,7 @@ import dataclasses
 import numpy as np
 
 __all__ = ["ShapeGeometry", "WallGeometry", "SceneGeometry", "scene_geometry", "rotation_matrices",
-           "pose_vertices", "wall_surfaces"]
+           "pose_vertices", "placed_walls", "wall_surfaces"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -45,6 +45,18 @@ class WallGeometry:
     half_extents: np.ndarray       # (2,) [m], inf = unbounded
     velocity: np.ndarray           # (3,) surface velocity [m/s]
     triangles: np.ndarray          # (T, 3, 3) [m] ((0, 3, 3) for planes)
+    translation: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(3))   # (3,) rigid motion [m/s]
+    opens_at: float = np.inf       # [s] a gate: gone from this time on (inf: always there)
+
+    def at(self, time: float) -> "WallGeometry | None":
+        """This wall at ``time`` [s]: moved by ``translation`` t, None once a gate has opened
+        (the step's :func:`jaxbreak.world.walls.walls_at` and gate test)."""
+        if float(time) >= self.opens_at:
+            return None
+        shift = np.asarray(self.translation, np.float64) * float(time)
+        if not np.any(shift):
+            return self
+        return dataclasses.replace(self, point=self.point + shift, triangles=self.triangles + shift)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -53,6 +65,12 @@ class SceneGeometry:
     walls: tuple = ()              # WallGeometry per wall index
     class_names: tuple = ()        # size-class labels (index = size-class id)
     domain: np.ndarray | None = None   # (2, 3) lower, upper corner [m], or None
+
+    @property
+    def walls_change(self) -> bool:
+        """Whether a wall moves or a gate opens during a run (then pictures and ParaView
+        files draw the walls of each frame at its time)."""
+        return any(np.any(w.translation != 0) or np.isfinite(w.opens_at) for w in self.walls)
 
     def size_class_ids(self) -> np.ndarray:
         """(S,) int: size-class index of each shape (-1: no class)."""
@@ -73,7 +91,8 @@ def scene_geometry(scene) -> SceneGeometry:
                                half_extents=np.asarray(w.half_extents, np.float64),
                                velocity=np.asarray(w.velocity, np.float64),
                                triangles=(np.zeros((0, 3, 3)) if w.triangles is None
-                                          else np.asarray(w.triangles, np.float64)))
+                                          else np.asarray(w.triangles, np.float64)),
+                               translation=np.asarray(w.translation, np.float64), opens_at=float(w.opens_at))
                   for w in scene.walls)
     domain = None if scene.domain is None else np.asarray(scene.domain, np.float64).reshape(2, 3)
     return SceneGeometry(shapes=shapes, walls=walls, class_names=tuple(scene.class_names), domain=domain)
@@ -124,13 +143,22 @@ def _clip_plane_to_box(point, normal, lo, hi):
     return pts[np.argsort(ang)]
 
 
-def wall_surfaces(walls, box) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def placed_walls(walls, time: float | None = None) -> list:
+    """``[(wall index, WallGeometry)]`` of the walls there at ``time`` [s] (None: as given,
+    t = 0 positions, every gate closed), each at its position then (:meth:`WallGeometry.at`)."""
+    if time is None:
+        return list(enumerate(walls))
+    return [(k, p) for k, p in ((k, w.at(time)) for k, w in enumerate(walls)) if p is not None]
+
+
+def wall_surfaces(walls, box, time: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Triangles of every wall for drawing: (points (P, 3), triangles (T, 3), wall index (T,)).
 
     Bounded rectangles are drawn as they are, mesh patches as their triangles; an unbounded
     plane (or an unbounded direction of one) is clipped to ``box`` ((2, 3): lower, upper
     corner [m]), a plane that misses the box is drawn as a square of the box's size about
-    its point.  Faces are wound so that their normal is the wall's normal."""
+    its point.  Faces are wound so that their normal is the wall's normal.  ``time`` [s]:
+    moving walls where they are then, opened gates left out (:func:`placed_walls`)."""
     box = np.asarray(box, np.float64).reshape(2, 3)
     points, tris, owner = [], [], []
 
@@ -145,7 +173,7 @@ def wall_surfaces(walls, box) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         owner.extend([k] * len(fan))
 
     size = float(np.max(box[1] - box[0]))
-    for k, w in enumerate(walls):
+    for k, w in placed_walls(walls, time):
         if w.kind == "mesh":
             t = np.asarray(w.triangles, np.float64).reshape(-1, 3, 3)
             base = sum(len(p) for p in points)

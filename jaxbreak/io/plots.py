@@ -53,7 +53,7 @@ def _sphere_mesh(radius: float, n_lon: int = 10, n_lat: int = 6):
     return verts, np.asarray(faces, np.int64)
 
 
-def snapshot3d_polygons(geometry, position, orientation, shape_id, alive, *, box=None):
+def snapshot3d_polygons(geometry, position, orientation, shape_id, alive, *, box=None, time: float | None = None):
     """What :func:`snapshot3d_png` draws, as data: every live particle as its polyhedron
     (spheres as a coarse 100-triangle mesh on their radius) at its pose, and the walls.
 
@@ -63,12 +63,14 @@ def snapshot3d_polygons(geometry, position, orientation, shape_id, alive, *, box
       box: (2, 3) [m] region for clipping unbounded planes; default: the live particles'
         bounding box grown by its largest side / 4 (at least 0.05 m), with every bounded
         wall (rectangle, mesh) inside the region drawn whole.
+      time: [s] of the state: moving walls drawn where they are then, opened gates left
+        out (:func:`jaxbreak.io.geometry.placed_walls`); None: the walls as built.
     Returns dict: ``triangles`` (T, 3, 3) [m] of the particles, ``owner`` (T,) particle slot,
     ``group`` (T,) colour group (size-class index, or shape id where the shapes have no
     class), ``labels`` (names of the groups), ``walls`` (W, 3, 3) [m] wall triangles,
     ``wall_owner`` (W,) wall index, ``box`` (2, 3) the drawn region (walls that miss it left out).
     """
-    from jaxbreak.io.geometry import pose_vertices, wall_surfaces
+    from jaxbreak.io.geometry import placed_walls, pose_vertices, wall_surfaces
 
     pos = np.asarray(position, np.float64).reshape(-1, 3)
     quat = np.asarray(orientation, np.float64).reshape(-1, 4)
@@ -99,7 +101,7 @@ def snapshot3d_polygons(geometry, position, orientation, shape_id, alive, *, box
             lo, hi = -np.full(3, 0.5), np.full(3, 0.5)
         pad = max(float(np.max(hi - lo)) / 4, 0.05)
         lo, hi = lo - pad, hi + pad
-        for w in geometry.walls:     # bounded walls near the particles are drawn whole
+        for _, w in placed_walls(geometry.walls, time):     # bounded walls near the particles are drawn whole
             if w.kind == "mesh":
                 pts = np.asarray(w.triangles).reshape(-1, 3)
             elif np.all(np.isfinite(w.half_extents)):
@@ -112,7 +114,7 @@ def snapshot3d_polygons(geometry, position, orientation, shape_id, alive, *, box
             lo, hi = np.maximum(lo, geometry.domain[0]), np.minimum(hi, geometry.domain[1])
         box = np.stack([lo, hi])
     box = np.asarray(box, np.float64).reshape(2, 3)
-    points, wtri, wown = wall_surfaces(geometry.walls, box)
+    points, wtri, wown = wall_surfaces(geometry.walls, box, time=time)
     walls = points[wtri] if len(wtri) else np.zeros((0, 3, 3))
     # walls that miss the region (a side wall beyond it) are not drawn
     tol = 1e-9 * max(float(np.max(box[1] - box[0])), 1.0)
@@ -123,7 +125,7 @@ def snapshot3d_polygons(geometry, position, orientation, shape_id, alive, *, box
 
 def snapshot3d_png(path: str, geometry, position, orientation, shape_id, alive, *, title: str = "",
                    box=None, elev: float = 25.0, azim: float = -60.0, dpi: int = 110,
-                   size: float = 6.5) -> str:
+                   size: float = 6.5, time: float | None = None) -> str:
     """A 3-D snapshot (matplotlib mplot3d): every live particle drawn as its polyhedron,
     coloured by size class (legend), shaded by a fixed light, with the plate and walls as
     translucent grey surfaces (unbounded planes clipped to ``box``, see
@@ -140,7 +142,7 @@ def snapshot3d_png(path: str, geometry, position, orientation, shape_id, alive, 
     from matplotlib.patches import Patch
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
-    d = snapshot3d_polygons(geometry, position, orientation, shape_id, alive, box=box)
+    d = snapshot3d_polygons(geometry, position, orientation, shape_id, alive, box=box, time=time)
     e, a = np.radians(elev), np.radians(azim)
     eye = np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
     light = np.array([0.4, -0.5, 0.77])

@@ -178,7 +178,8 @@ def _write_geometry(group, geometry) -> None:
         g = walls.create_group(f"{k:05d}")
         g.attrs.update(name=w.name, kind=w.kind, material=int(w.material))
         for name, unit in (("point", "m"), ("normal", "1"), ("u_axis", "1"), ("v_axis", "1"),
-                           ("half_extents", "m"), ("velocity", "m/s"), ("triangles", "m")):
+                           ("half_extents", "m"), ("velocity", "m/s"), ("triangles", "m"), ("translation", "m/s"),
+                           ("opens_at", "s")):
             _dataset(g, name, np.asarray(getattr(w, name), np.float64), unit)
     _dataset(group, "class_names", np.array(list(geometry.class_names), dtype=object).astype(h5py.string_dtype())
              if geometry.class_names else np.zeros(0, h5py.string_dtype()), "1")
@@ -289,7 +290,10 @@ def _read_geometry(group):
         walls.append(WallGeometry(name=_attr(g.attrs["name"]), kind=_attr(g.attrs["kind"]),
                                   material=int(g.attrs["material"]),
                                   **{n: g[n][()] for n in ("point", "normal", "u_axis", "v_axis", "half_extents",
-                                                           "velocity", "triangles")}))
+                                                           "velocity", "triangles")},
+                                  # files written before walls moved: static walls, no gates
+                                  **({"translation": g["translation"][()]} if "translation" in g else {}),
+                                  **({"opens_at": float(g["opens_at"][()])} if "opens_at" in g else {})))
     names = tuple(_attr(x) for x in group["class_names"][()]) if "class_names" in group else ()
     domain = group["domain"][()] if "domain" in group else None
     return SceneGeometry(shapes=tuple(shapes), walls=tuple(walls), class_names=names, domain=domain)

@@ -11,9 +11,13 @@
                            data below plus "radius" (ParaView: Glyph filter, sphere glyph,
                            scale array "radius", scale factor 2; or the Point Gaussian
                            representation with "radius" as the scale array)
-    walls.vtu              the walls and wall meshes as triangles (static; unbounded planes
-                           clipped to the scene's domain, else to the particles' extent);
-                           cell data "wall" (wall index), "material", "velocity" [m/s]
+    walls.vtu              the walls and wall meshes as triangles (unbounded planes clipped
+                           to the scene's domain, else to the particles' extent); cell data
+                           "wall" (wall index), "material", "velocity" (surface velocity of
+                           a belt) and "translation" (rigid motion) [m/s]
+    walls.pvd              instead, where a wall moves or a gate opens: a time series of
+    walls_00000.vtu        the walls at each frame's time (moved walls where they are then,
+                           opened gates left out; same cell data)
 
 Per-particle data (cell data of particles_*.vtu, point data of spheres_*.vtu), SI units:
 ``id`` (slot index), ``shape_id``, ``size_class`` (index into the scene's classes, -1 none),
@@ -117,17 +121,20 @@ def _box(geometry: SceneGeometry, frames, batched, replicate):
     return np.stack([lo - pad, hi + pad])
 
 
-def write_walls_vtu(path, geometry: SceneGeometry, box) -> str | None:
-    """The walls as triangles (see the module doc); None (nothing written) without walls."""
+def write_walls_vtu(path, geometry: SceneGeometry, box, time: float | None = None) -> str | None:
+    """The walls as triangles (see the module doc), at ``time`` [s] (None: as built);
+    None (nothing written) without walls."""
     import meshio
 
     if not geometry.walls:
         return None
-    pts, tris, owner = wall_surfaces(geometry.walls, box)
+    pts, tris, owner = wall_surfaces(geometry.walls, box, time=time)
+    per_wall = lambda name, width: np.array([getattr(w, name) for w in geometry.walls], np.float64).reshape(
+        -1, width)[owner]
     mats = np.array([w.material for w in geometry.walls], np.int32)[owner]
-    vel = np.array([w.velocity for w in geometry.walls], np.float64).reshape(-1, 3)[owner]
     mesh = meshio.Mesh(pts, [("triangle", tris)],
-                       cell_data={"wall": [owner.astype(np.int32)], "material": [mats], "velocity": [vel]})
+                       cell_data={"wall": [owner.astype(np.int32)], "material": [mats],
+                                  "velocity": [per_wall("velocity", 3)], "translation": [per_wall("translation", 3)]})
     _write_mesh(path, mesh)
     return os.fspath(path)
 
@@ -151,7 +158,8 @@ def write_vtk(folder, frames: dict, geometry: SceneGeometry, *, final=None, repl
     ``final``: the final :class:`~jaxbreak.world.state.ParticleState` (or a dict of its
     arrays) whose angular velocity and compressive force go into the last frame.  Frames of
     replicates (a batched run) are written for ``replicate``.  Returns the paths written:
-    {"particles": .pvd or None, "spheres": .pvd or None, "walls": .vtu or None, "frames": n}.
+    {"particles": .pvd or None, "spheres": .pvd or None, "walls": .vtu, .pvd (walls that
+    move or open) or None, "frames": n}.
     """
     import meshio
 
@@ -220,9 +228,15 @@ def write_vtk(folder, frames: dict, geometry: SceneGeometry, *, final=None, repl
             name = f"spheres_{k:05d}.vtu"
             _write_mesh(os.path.join(folder, name), mesh)
             sphere_entries.append((t, name))
-    out = {"particles": None, "spheres": None, "frames": n_frames,
-           "walls": write_walls_vtu(os.path.join(folder, "walls.vtu"), geometry,
-                                    _box(geometry, frames, batched, replicate))}
+    box = _box(geometry, frames, batched, replicate)
+    out = {"particles": None, "spheres": None, "frames": n_frames}
+    if geometry.walls and geometry.walls_change:   # the walls of each frame, at its time
+        entries = [(float(times[k]), f"walls_{k:05d}.vtu") for k in range(n_frames)]
+        for t, name in entries:
+            write_walls_vtu(os.path.join(folder, name), geometry, box, time=t)
+        out["walls"] = write_pvd(os.path.join(folder, "walls.pvd"), entries)
+    else:
+        out["walls"] = write_walls_vtu(os.path.join(folder, "walls.vtu"), geometry, box)
     if poly_entries:
         out["particles"] = write_pvd(os.path.join(folder, "particles.pvd"), poly_entries)
     if sphere_entries:

@@ -123,3 +123,66 @@ def test_drop_scene_writes_a_series_per_orientation(tmp_path):
         cf = [meshio.read(folder / f).cell_data["compressive_force"][0][0] for _, f in entries]
         assert max(cf) > 0 and not np.isnan(cf).any()        # the force of the impact is in the frames
     assert os.path.exists(tmp_path / "d" / "replicate_000" / "walls.vtu")
+
+
+def test_moving_walls_and_gates_are_drawn_where_they_are_at_each_frame(tmp_path):
+    """A rectangle lifting at 0.5 m/s, a mesh triangle sliding at 1 m/s in x, a gate that
+    opens at t = 0.15 s and a static floor: walls.pvd lists a walls file per frame, each with
+    the moving walls at point + translation t (the step's walls_at) and without the gate
+    once it has opened; a result file keeps translation and opens_at, and its export draws
+    the same walls.  Frames are made by hand (no run: the drawing is what is tested)."""
+    import trimesh
+
+    from jaxbreak.io.plots import snapshot3d_polygons
+
+    tri = trimesh.Trimesh([[0.5, 0, 0], [0.6, 0, 0], [0.5, 0.1, 0.1]], [[0, 1, 2]], process=False)
+    walls = [plane([0, 0, 0], [0, 0, 1], material=1, name="floor"),
+             rectangle([0, 0, 0.1], [0, 0, 1], [1, 0, 0], (0.2, 0.2), material=1, name="lift", translation=(0, 0, 0.5)),
+             *mesh_walls(tri, material=1, name="slide", translation=(1.0, 0, 0)),
+             rectangle([0, 0.3, 0.2], [0, -1, 0], [1, 0, 0], (0.3, 0.2), material=1, name="gate", opens_at=0.15)]
+    scene = Scene(shapes=[sphere(0.03)], materials=[mat.SINTER, mat.STEEL],
+                  interactions={("sinter", "steel"): mat.Interaction(0.5, 0.5, 0.0, stiffness=1e5)}, walls=walls,
+                  effects=Effects(gravity=True, walls=True, particle_contact=False), law="hooke", stiffness=1e5,
+                  dt=1e-4, domain=((-1, -1, -1), (1, 1, 1)))
+    geometry = scene_geometry(scene)
+    assert geometry.walls_change and not scene_geometry(Scene(
+        shapes=[sphere(0.03)], materials=[mat.SINTER, mat.STEEL], interactions=scene.interactions, walls=walls[:1],
+        effects=scene.effects, law="hooke", stiffness=1e5, dt=1e-4)).walls_change
+    times = np.array([0.0, 0.1, 0.2])
+    F, C = len(times), 2
+    frames = {"time": times, "position": np.tile([[0.0, 0.0, 0.5], [0.1, 0.0, 0.5]], (F, 1, 1)),
+              "orientation": np.tile([1.0, 0, 0, 0], (F, C, 1)), "velocity": np.zeros((F, C, 3)),
+              "shape_id": np.zeros((F, C), np.int32), "alive": np.ones((F, C), bool), "mass": np.ones((F, C))}
+    out = write_vtk(tmp_path / "vtk", frames, geometry)
+    assert out["walls"].endswith("walls.pvd") and not os.path.exists(tmp_path / "vtk" / "walls.vtu")
+    entries = read_pvd(out["walls"])
+    assert [t for t, _ in entries] == times.tolist()
+
+    def check(folder, entries):
+        for t, name in entries:
+            w = meshio.read(os.path.join(folder, name))
+            owner, tris = w.cell_data["wall"][0], w.points[w.cells[0].data]
+            assert sorted(set(owner.tolist())) == ([0, 1, 2, 3] if t < 0.15 else [0, 1, 2])
+            np.testing.assert_allclose(tris[owner == 1][..., 2], 0.1 + 0.5 * t, atol=1e-12)     # lifted
+            np.testing.assert_allclose(np.sort(tris[owner == 2].reshape(-1, 3), 0),
+                                       np.sort(np.asarray(tri.vertices) + [t, 0, 0], 0), atol=1e-12)   # slid
+            np.testing.assert_allclose(tris[owner == 0][..., 2], 0.0)                          # static floor
+            np.testing.assert_allclose(w.cell_data["translation"][0][owner == 1], [[0, 0, 0.5]] * int(np.sum(owner == 1)))
+
+    check(str(tmp_path / "vtk"), entries)
+    # the picture draws the same walls at the state's time
+    pic = snapshot3d_polygons(geometry, frames["position"][-1], frames["orientation"][-1], frames["shape_id"][-1],
+                              frames["alive"][-1], time=0.2)
+    assert 3 not in pic["wall_owner"]
+    np.testing.assert_allclose(pic["walls"][pic["wall_owner"] == 1][..., 2], 0.2)
+    # a result file keeps the walls' motion: its export is the same series
+    from jaxbreak.runner import SimulationResult
+
+    res = SimulationResult(state=scene.make_state(capacity=C, position=frames["position"][-1]), records={},
+                           frames=frames, n_steps=2000)
+    write_result(str(tmp_path / "r.h5"), res, summary={}, scene=scene)
+    back = read_result(str(tmp_path / "r.h5"))["geometry"]
+    assert [float(w.opens_at) for w in back.walls] == [np.inf, np.inf, np.inf, 0.15]
+    np.testing.assert_array_equal(back.walls[1].translation, [0, 0, 0.5])
+    export_result_vtk(str(tmp_path / "r.h5"), str(tmp_path / "exported"))
+    check(str(tmp_path / "exported"), read_pvd(str(tmp_path / "exported" / "walls.pvd")))
