@@ -205,7 +205,7 @@ def run_shatter(opts: ShatterOptions, *, output: str | None = None, png: str | N
     if png is not None:   # 3-D: particles as their polyhedra by size class, with the plate and walls
         from jaxbreak.io.geometry import scene_geometry
         snapshot3d_png(png, scene_geometry(scene), final.position, final.orientation, final.shape_id, final.alive,
-                       title=f"shatter t = {float(final.time):.3f} s")
+                       title=f"shatter t = {float(final.time):.3f} s", time=float(final.time))
     if vtk is not None:
         from jaxbreak.io.geometry import scene_geometry
         from jaxbreak.io.vtk import write_vtk_runs
