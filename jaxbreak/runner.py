@@ -11,6 +11,8 @@ The step itself is :func:`jaxbreak.step.make_step`.
 from __future__ import annotations
 
 import collections
+import contextlib
+import contextvars
 import dataclasses
 import functools
 import math
@@ -35,7 +37,7 @@ from jaxbreak.world.scene import Scene, SceneParams, StepConfig
 from jaxbreak.world.state import ParticleState, capacity_bucket, live_extent, resize_state
 
 __all__ = ["simulate", "run_steps", "SimulationResult", "SimulationError", "MAX_CAPACITY", "chunk_lengths",
-           "whole_chunks"]
+           "whole_chunks", "compiler_options"]
 
 
 class SimulationError(RuntimeError):
@@ -105,7 +107,7 @@ def run_steps(cfg: StepConfig, params: SceneParams, state: ParticleState, n_step
     test suite) but the chunk runs long enough for faster code to pay."""
     if pairs is None:
         pairs = nbrs
-    if compiler_options is not None:
+    if compiler_options is not None or _COMPILER_OPTIONS.get():   # ahead of time, with the options
         args = (params, state, pairs)
         return _executable(cfg, int(n_steps), record, False, args, {}, compiler_options)(*args)
     return _compiled_chunk(cfg, int(n_steps), record)(params, state, pairs)
@@ -124,10 +126,30 @@ def clear_compiled() -> None:
     _compiled_chunk.cache_clear()
 
 
+_COMPILER_OPTIONS = contextvars.ContextVar("jaxbreak_compiler_options", default=None)
+
+
+@contextlib.contextmanager
+def compiler_options(options: dict):
+    """XLA options for every chunk the runner compiles inside the block (``simulate``,
+    scenes, ``run_steps``; part of the compile key), e.g.
+    ``{"xla_backend_optimization_level": 1}`` for a long run in a process that compiles at
+    level 0 (the test suite: level 0 compiles fast, but runs ~4.5x slower)."""
+    if not isinstance(options, dict):
+        raise ValueError(f"compiler_options must be a dict of XLA options, got {type(options).__name__}")
+    token = _COMPILER_OPTIONS.set({**(_COMPILER_OPTIONS.get() or {}), **options})
+    try:
+        yield
+    finally:
+        _COMPILER_OPTIONS.reset(token)
+
+
 def _executable(cfg, n, record, batched, args, timings, compiler_options: dict | None = None):
     """The compiled chunk for these static settings and argument shapes (compiled ahead of
     time, so that compile and run times are told apart); ``compiler_options``: XLA
-    options of this compile (part of the key)."""
+    options of this compile, over those of an enclosing :func:`compiler_options` block
+    (part of the key)."""
+    compiler_options = {**(_COMPILER_OPTIONS.get() or {}), **(compiler_options or {})} or None
     leaves, tree = jax.tree_util.tree_flatten(args)
     extra = tuple(sorted((compiler_options or {}).items()))
     key = (cfg, n, record, batched, tree, tuple((x.shape, str(x.dtype), getattr(x, "sharding", None)) for x in leaves),
@@ -219,7 +241,7 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
              throw: bool = True, output: str | None = None, summary: dict | None = None,
              params: SceneParams | None = None, max_neighbors: int | None = None,
              wall_capacity: int | str | None = "auto", active_capacity: int | str | None = "auto",
-             candidate_capacity: int | str | None = "auto",
+             candidate_capacity: int | str | None = "auto", mesh_capacity: int | str | None = "auto",
              capacity: int | str | None = "auto", initial_capacity: int | None = None,
              max_capacity: int = MAX_CAPACITY, frame_every: int | None = None,
              devices: int | None = None, checkpoint: str | None = None, checkpoint_every: float = 600.0,
@@ -254,6 +276,9 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
         :func:`jaxbreak.broadphase.contact_lists.allocate_pairs`).
       candidate_capacity: length of the list of the neighbour list's real pairs, compacted
         at each build ("auto", None or an int; same function).
+      mesh_capacity: with particle contacts, length of the list of particles within reach
+        of a mesh patch, re-selected at each build: the mesh stage evaluates only those
+        ("auto", None: every particle every step, or an int; same function).
       capacity: particle slots of a breakage scene.  "auto": the step runs on the live
         particles' slots plus a margin (``initial_capacity``, default the highest alive slot
         plus one pattern, in a power-of-two bucket); when breakage runs out of free slots
@@ -302,8 +327,11 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
     if scene.effects.particle_contact:
         # the wall list is rebuilt with the neighbour list (no per-step selection)
         pairs = allocate_pairs(scene, params, state, max_neighbors=max_neighbors, active_capacity=active_capacity,
-                               wall_capacity=wall_capacity, candidate_capacity=candidate_capacity)
+                               wall_capacity=wall_capacity, candidate_capacity=candidate_capacity,
+                               mesh_capacity=mesh_capacity)
         wall_capacity = None
+    else:   # validated all the same: a bad option is an error, not ignored
+        resolve_capacity(mesh_capacity, "mesh_capacity", lambda: None)
     cfg = scene.step_config()   # the neighbour list's static sizes live in its own pytree
 
     buckets = [None] if cfg.vertex_buckets is None else list(range(len(cfg.vertex_buckets)))
@@ -383,7 +411,8 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
     t_start = time.perf_counter()
     retried_nonfinite = False     # this chunk was re-run after a non-finite state with a capacity overflow
     shrinks = 0                   # times the pair lists / size classes were cut after a burst
-    seen = {"max_active": 0, "max_candidates": 0, "max_wall": 0}   # the run's maxima (the lists count per chunk)
+    # the run's maxima (the lists count per chunk)
+    seen = {"max_active": 0, "max_candidates": 0, "max_wall": 0, "max_mesh": 0}
     n_live = int(np.sum(np.asarray(state.alive)))   # live particles at the last accepted chunk's end
     while done < n_steps:
         n = min(chunk_steps if frame_every is None else interval[starts.index(done % frame_every)], n_steps - done)

@@ -32,6 +32,7 @@ from jaxbreak.core.compaction import compact_mask, pad_row
 from jaxbreak.core.errors import ErrorCode
 from jaxbreak.core.validation import resolve_capacity
 from jaxbreak.physics.pair_geometry import centre_line_separated, facing_faces_separated
+from jaxbreak.physics.meshes import mesh_reach
 from jaxbreak.physics.planes import plane_reach
 
 __all__ = ["PairState", "allocate_pairs", "reallocate_pairs", "overflowed", "broad_phase", "pair_entries",
@@ -62,6 +63,10 @@ class PairState:
     #                                         (jaxbreak.step.pairs); 0 = unknown; None: no cache
     seen_key: jax.Array | None = None      # (C, 2) uint32: each slot's key when ``gap`` was last
     #                                         updated (a new particle in a slot has a new key)
+    mesh_slots: jax.Array | None = None    # (M_m,) int32 particles within reach of a mesh patch
+    #                                         + skin/2 at the last build, increasing, padded with
+    #                                         C; None: the mesh stage evaluates all C particles
+    max_mesh: jax.Array | None = None      # int32 scalar: most such particles seen (for sizing)
     max_class: jax.Array | None = None     # (2, B) int32: most pairs seen in a step per polyhedron
     #                                         size class (row 0) and left for its full SAT (row 1),
     #                                         for sizing StepConfig.pair_capacity / sat_capacity;
@@ -85,7 +90,8 @@ def _skin(scene) -> float:
 
 def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=None,
                    capacity_multiplier: float = 1.5, active_capacity="auto", wall_capacity="auto",
-                   candidate_capacity="auto", cell_size=None, separation_cache: bool | None = None) -> PairState:
+                   candidate_capacity="auto", cell_size=None, separation_cache: bool | None = None,
+                   mesh_capacity="auto") -> PairState:
     """Host side: size and build the first neighbour list for ``state``.
 
     Args:
@@ -105,6 +111,11 @@ def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=No
         (entries within reach of a plane + skin/2); "auto": the larger of N/8, 8 and
         ``capacity_multiplier`` x the current count; None: the wall stage selects its
         entries itself every step.  Overflow sets ``WALL_LIST_OVERFLOW``.
+      mesh_capacity: length M_m of the list of particles within reach of a mesh patch
+        (+ skin/2), rebuilt with the neighbour list; the mesh stage evaluates only those;
+        "auto": the larger of N/8, 8 and ``capacity_multiplier`` x the current count; None
+        (and with moving walls): every particle every step.  Overflow sets
+        ``MESH_LIST_OVERFLOW``.
       cell_size: the grid's cell [m] (``neighbors.allocate``); None: the largest pair reach
         2 r_max + skin (a 3 x 3 x 3 stencil).  Half of it (5 x 5 x 5), sized for the state,
         took 0.85x the rebuild time of the run's full-reach list on the 160-particle breaking
@@ -144,11 +155,17 @@ def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=No
     # validated even without planes: a bad option is an error, not ignored
     wall_capacity = resolve_capacity(wall_capacity, "wall_capacity", lambda: max(
         math.ceil(n_live / 8), math.ceil(capacity_multiplier * reach()), _MIN_LIST) if P else None)
+    Q = params.walls.n_patches if scene.effects.walls and params.walls is not None else 0
+    near_mesh = lambda: int(jnp.sum(mesh_reach(params.walls, state.position, radius, state.alive,
+                                               0.5 * nbrs.config.skin)))
+    mesh_capacity = resolve_capacity(mesh_capacity, "mesh_capacity", lambda: max(
+        math.ceil(n_live / 8), math.ceil(capacity_multiplier * near_mesh()), _MIN_LIST) if Q else None)
     if params.walls is not None and params.walls.moving:
         # a list selected at a build would miss a wall that moved since: with moving walls
-        # the plane stage evaluates its entries every step
-        wall_capacity = None
+        # the plane and mesh stages evaluate their entries every step
+        wall_capacity = mesh_capacity = None
     wall_slots = None if not (P and wall_capacity) else jnp.full((min(wall_capacity, C * P),), C * P, jnp.int32)
+    mesh_slots = None if not (Q and mesh_capacity) else jnp.full((min(mesh_capacity, C),), C, jnp.int32)
     buckets = scene._pair_buckets()[0]
     if separation_cache is None:
         separation_cache = buckets is not None
@@ -158,6 +175,7 @@ def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=No
                        spring=jnp.zeros((L, 3), state.dtype),
                        active_slots=slots, max_active=jnp.zeros((), jnp.int32),
                        wall_slots=wall_slots, max_wall=jnp.zeros((), jnp.int32),
+                       mesh_slots=mesh_slots, max_mesh=None if mesh_slots is None else jnp.zeros((), jnp.int32),
                        gap=jnp.zeros((L,), state.dtype) if separation_cache else None,
                        seen_key=jnp.asarray(state.key) if separation_cache else None,
                        max_class=None if buckets is None else jnp.zeros((2, len(buckets)), jnp.int32))
@@ -173,16 +191,24 @@ def _candidate_list(idx, capacity: int):
 
 
 def _build_wall_list(params, pstate: PairState, position, radius, alive) -> PairState:
-    """Re-select the particle-plane entries (at a neighbour-list build)."""
-    if pstate.wall_slots is None:
-        return pstate
+    """Re-select the particle-plane entries and the particles near a mesh patch (at a
+    neighbour-list build)."""
     # entries that can touch before the next build: no particle moves more than skin/2
-    # between builds, and planes do not move
-    reach = plane_reach(params.walls, position, radius, alive, 0.5 * pstate.nbrs.config.skin)
-    slots, count = compact_mask(reach, pstate.wall_slots.shape[0])
-    bit = jnp.where(count > slots.shape[0], ErrorCode.WALL_LIST_OVERFLOW, 0).astype(jnp.int32)
-    return dataclasses.replace(pstate, wall_slots=slots, max_wall=jnp.maximum(pstate.max_wall, count),
-                               nbrs=dataclasses.replace(pstate.nbrs, error=pstate.nbrs.error | bit))
+    # between builds, and the walls do not move (lists are off with moving walls)
+    margin = 0.5 * pstate.nbrs.config.skin
+    if pstate.wall_slots is not None:
+        reach = plane_reach(params.walls, position, radius, alive, margin)
+        slots, count = compact_mask(reach, pstate.wall_slots.shape[0])
+        bit = jnp.where(count > slots.shape[0], ErrorCode.WALL_LIST_OVERFLOW, 0).astype(jnp.int32)
+        pstate = dataclasses.replace(pstate, wall_slots=slots, max_wall=jnp.maximum(pstate.max_wall, count),
+                                     nbrs=dataclasses.replace(pstate.nbrs, error=pstate.nbrs.error | bit))
+    if pstate.mesh_slots is not None:
+        near = mesh_reach(params.walls, position, radius, alive, margin)
+        slots, count = compact_mask(near[:, None], pstate.mesh_slots.shape[0])
+        bit = jnp.where(count > slots.shape[0], ErrorCode.MESH_LIST_OVERFLOW, 0).astype(jnp.int32)
+        pstate = dataclasses.replace(pstate, mesh_slots=slots, max_mesh=jnp.maximum(pstate.max_mesh, count),
+                                     nbrs=dataclasses.replace(pstate.nbrs, error=pstate.nbrs.error | bit))
+    return pstate
 
 
 def reallocate_pairs(scene, params, state, old: PairState, start: PairState | None = None,
@@ -200,7 +226,8 @@ def reallocate_pairs(scene, params, state, old: PairState, start: PairState | No
     ``end_state`` (None if not built), for sizing what depends on it (the pair classes)."""
     cfg = old.nbrs.config
     err = int(old.nbrs.error)
-    grow_list = bool(err & (nb.OVERFLOW_BITS & ~(ErrorCode.CONTACT_OVERFLOW | ErrorCode.WALL_LIST_OVERFLOW)))
+    grow_list = bool(err & (nb.OVERFLOW_BITS & ~(ErrorCode.CONTACT_OVERFLOW | ErrorCode.WALL_LIST_OVERFLOW
+                                                 | ErrorCode.MESH_LIST_OVERFLOW)))
     # double only what overflowed (a full cell also truncates the row counts, so K is then
     # taken from the end state's measurement below, not doubled blindly: doubling both made a
     # breaking charge's rows 2.4x longer than needed)
@@ -220,11 +247,13 @@ def reallocate_pairs(scene, params, state, old: PairState, start: PairState | No
     candidates = None if old.active_slots is None else grown(old.candidates, old.max_candidates,
                                                              ErrorCode.CANDIDATE_OVERFLOW)
     wall = grown(old.wall_slots, old.max_wall, ErrorCode.WALL_LIST_OVERFLOW)
+    mesh = grown(old.mesh_slots, old.max_mesh, ErrorCode.MESH_LIST_OVERFLOW)
     if grow_list and end_state is not None:
         # the sizes the end state needs (x the allocation's multiplier): a better guess than 2x
         ahead = allocate_pairs(scene, params, end_state, max_neighbors=None,
                                active_capacity="auto" if active is not None else None,
-                               wall_capacity="auto" if wall is not None else None, separation_cache=False)
+                               wall_capacity="auto" if wall is not None else None,
+                               mesh_capacity="auto" if mesh is not None else None, separation_cache=False)
         k = max(k, ahead.nbrs.config.max_neighbors)
         if cells is not None and ahead.nbrs.config.method == "cell":
             cells = max(cells, ahead.nbrs.config.cell_capacity)
@@ -234,8 +263,11 @@ def reallocate_pairs(scene, params, state, old: PairState, start: PairState | No
             candidates = max(candidates, ahead.candidates.shape[0])
         if wall is not None:
             wall = max(wall, ahead.wall_slots.shape[0])
+        if mesh is not None:
+            mesh = max(mesh, ahead.mesh_slots.shape[0])
     new = allocate_pairs(scene, params, state, max_neighbors=k, cell_capacity=cells, active_capacity=active,
-                         wall_capacity=wall, candidate_capacity=candidates, separation_cache=old.gap is not None)
+                         wall_capacity=wall, candidate_capacity=candidates, separation_cache=old.gap is not None,
+                         mesh_capacity=mesh)
     if start is not None:
         spring, gap = move_history(start, new.nbrs.idx, new.candidates)
         new = dataclasses.replace(new, spring=spring, gap=gap, seen_key=start.seen_key)
@@ -328,6 +360,7 @@ def chunk_start(pstate: PairState | None) -> PairState | None:
         return None
     zero = jnp.zeros((), jnp.int32)
     return dataclasses.replace(pstate, max_active=zero, max_candidates=zero, max_wall=zero,
+                               max_mesh=None if pstate.max_mesh is None else zero,
                                max_class=None if pstate.max_class is None else jnp.zeros_like(pstate.max_class))
 
 
@@ -598,4 +631,5 @@ def resize_pairs(pstate: PairState, capacity: int, n_planes: int) -> PairState:
     # active list are per candidate, so they stay as they are
     return dataclasses.replace(
         pstate, nbrs=new_nbrs, candidates=flat(pstate.candidates, K), wall_slots=flat(pstate.wall_slots, n_planes),
+        mesh_slots=flat(pstate.mesh_slots, 1),
         seen_key=None if pstate.seen_key is None else rows(pstate.seen_key, 0))

@@ -68,6 +68,8 @@ Error bits (``nbrs.error``, an ``int32`` scalar):
   entries within reach than the wall list holds.
 * ``CANDIDATE_OVERFLOW``: set by :mod:`jaxbreak.broadphase.contact_lists` at a build: the
   list holds more real pairs than its compacted candidate list.
+* ``MESH_LIST_OVERFLOW``: set there at a build: more particles within reach of a mesh
+  patch than the mesh list holds.
 
 Rebuild criterion (:func:`needs_rebuild`): an alive particle moved by more than
 ``skin / 2`` since the last build (radius growth counts as motion), or the alive mask
@@ -134,6 +136,7 @@ __all__ = [
     "CONTACT_OVERFLOW",
     "WALL_LIST_OVERFLOW",
     "CANDIDATE_OVERFLOW",
+    "MESH_LIST_OVERFLOW",
     "OVERFLOW_BITS",
 ]
 
@@ -147,6 +150,7 @@ OUTSIDE_GRID = int(ErrorCode.OUTSIDE_GRID)
 CONTACT_OVERFLOW = int(ErrorCode.CONTACT_OVERFLOW)
 WALL_LIST_OVERFLOW = int(ErrorCode.WALL_LIST_OVERFLOW)
 CANDIDATE_OVERFLOW = int(ErrorCode.CANDIDATE_OVERFLOW)
+MESH_LIST_OVERFLOW = int(ErrorCode.MESH_LIST_OVERFLOW)
 #: the bits that mean "the list may be missing pairs" (grow and re-run); INVALID_INPUT is
 #: fatal (non-finite input: growing the list cannot help) and OUTSIDE_GRID a warning.
 OVERFLOW_BITS = int(LIST_OVERFLOW)

@@ -39,6 +39,7 @@ class ErrorCode(enum.IntFlag):
     RECORD_OVERFLOW = 8192     # a recorded particle had more pair contacts than contact_record's max_pairs
     SAT_OVERFLOW = 16384       # more pairs of one size class left by the facing faces than its full-SAT capacity
     CANDIDATE_OVERFLOW = 32768  # more real pairs in the neighbour list than its compacted candidate list holds
+    MESH_LIST_OVERFLOW = 65536  # mesh-list capacity exceeded (particles within reach of a mesh patch)
 
 
 _TEXT = {
@@ -58,6 +59,7 @@ _TEXT = {
     ErrorCode.SAT_OVERFLOW: "more pairs of one shape-size class left by the facing-face test than its "
                             "full-SAT capacity",
     ErrorCode.CANDIDATE_OVERFLOW: "candidate-list capacity exceeded (pairs of the neighbour list)",
+    ErrorCode.MESH_LIST_OVERFLOW: "mesh-list capacity exceeded (particles within reach of a mesh patch)",
     ErrorCode.RECORD_OVERFLOW: "a recorded particle had more pair contacts than contact_record's max_pairs "
                                "(raise max_pairs)",
 }
@@ -70,7 +72,8 @@ FATAL = (ErrorCode.NAN | ErrorCode.ESCAPED | ErrorCode.INVALID_INPUT | ErrorCode
 NONFINITE = ErrorCode.NAN | ErrorCode.INVALID_INPUT
 #: Bits of a contact list that may be missing pairs: grow that list and re-run the chunk.
 LIST_OVERFLOW = (ErrorCode.NEIGHBOR_OVERFLOW | ErrorCode.CELL_OVERFLOW | ErrorCode.RADIUS_OVERFLOW
-                 | ErrorCode.CONTACT_OVERFLOW | ErrorCode.WALL_LIST_OVERFLOW | ErrorCode.CANDIDATE_OVERFLOW)
+                 | ErrorCode.CONTACT_OVERFLOW | ErrorCode.WALL_LIST_OVERFLOW | ErrorCode.CANDIDATE_OVERFLOW
+                 | ErrorCode.MESH_LIST_OVERFLOW)
 #: Bits the runner can clear by growing a static capacity and re-running the chunk.
 RETRYABLE = (LIST_OVERFLOW | ErrorCode.WALL_OVERFLOW | ErrorCode.SLOT_OVERFLOW | ErrorCode.PAIR_BUCKET_OVERFLOW
              | ErrorCode.SAT_OVERFLOW)

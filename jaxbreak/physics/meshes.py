@@ -3,7 +3,7 @@
 Every step each particle's candidate triangles (closest-point distance below its radius
 plus a margin) are ranked and the nearest ``max_triangles`` are evaluated exactly
 (:func:`~jaxbreak.narrowphase.sphere_triangle`, :func:`polyhedron_triangle`).  More
-candidates than that sets the sticky ``NEIGHBOR_OVERFLOW`` bit (the runner raises): a missed
+candidates than that sets the sticky ``MESH_OVERFLOW`` bit (the runner raises): a missed
 contact is never silent.  Within a patch (coplanar triangles) the deepest triangle gives
 the contact, so a particle on the seam of two triangles of one flat wall feels one contact.
 """
@@ -14,9 +14,28 @@ import jax.numpy as jnp
 
 from jaxbreak.physics import narrowphase as nph
 
-__all__ = ["mesh_contacts", "MAX_TRIANGLES_PER_PARTICLE"]
+__all__ = ["mesh_contacts", "mesh_reach", "MAX_TRIANGLES_PER_PARTICLE", "CANDIDATE_MARGIN"]
 
 MAX_TRIANGLES_PER_PARTICLE = 8
+
+#: a triangle is a candidate of a particle within its bounding radius x (1 + this)
+CANDIDATE_MARGIN = 0.05
+
+
+def mesh_reach(walls, position, bounding_radius, alive, margin=0.0):
+    """(C,) bool: alive particles with a mesh triangle within their candidate distance
+    (bounding radius x (1 + :data:`CANDIDATE_MARGIN`)) + ``margin`` [m] — the only
+    particles whose mesh contacts (:func:`mesh_contacts`) can be non-empty while none moves
+    more than ``margin``.  C x T closest points: for a list selected at neighbour-list
+    builds, not every step."""
+    tri = walls.tri
+    if tri.shape[0] == 0:
+        return jnp.zeros(position.shape[:1], bool)
+    closest = jax.vmap(lambda p: jax.vmap(lambda t: nph.closest_point_triangle(p, t))(tri))(position)   # (C, T, 3)
+    d = closest - position[:, None, :]
+    dist2 = d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]
+    reach = (1 + CANDIDATE_MARGIN) * jnp.asarray(bounding_radius) + jnp.asarray(margin)
+    return jnp.asarray(alive) & jnp.any(dist2 < (reach * reach)[:, None], axis=1)
 
 
 def mesh_contacts(walls, position, radius, is_sphere, rotation=None, shape_id=None, features=None,
@@ -31,7 +50,7 @@ def mesh_contacts(walls, position, radius, is_sphere, rotation=None, shape_id=No
     k = min(max_triangles, T)
     closest = jax.vmap(lambda p: jax.vmap(lambda t: nph.closest_point_triangle(p, t))(tri))(position)  # (C,T,3)
     dist = jnp.linalg.norm(closest - position[:, None, :], axis=-1)
-    margin = 0.05 * radius[:, None]
+    margin = CANDIDATE_MARGIN * radius[:, None]
     cand = dist < radius[:, None] + margin
     overflow = jnp.any(jnp.sum(cand, axis=1) > k)
     _, idx = jax.lax.top_k(-dist, k)                       # (C, k) nearest triangles

@@ -19,8 +19,7 @@ the scene's Hooke stiffness; multiple breakage up to ``levels`` (default 2).
 Default durations are short so that a default run finishes in minutes on two cores:
 0.6 s without breakage (the first particles fall through the chute and hit the baffle),
 only 0.02 s with breakage (a smoke run: the particles are still on the upper belt; a
-polyhedral step costs tens of times a sphere step today, mostly the mesh patches tested
-densely against every slot).  Steady state at the outlet needs about 2.5 s of simulated
+polyhedral step costs tens of times a sphere step).  Steady state at the outlet needs about 2.5 s of simulated
 time (``--duration``).
 """
 from __future__ import annotations

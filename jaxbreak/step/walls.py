@@ -1,5 +1,6 @@
 """The wall stage: plane/rectangle walls on a list of (particle, plane) entries, and
-triangle-mesh patches (dense over particles x patches)."""
+triangle-mesh patches on a list of the particles near them (else dense over particles x
+patches)."""
 from __future__ import annotations
 
 import jax.numpy as jnp
@@ -131,40 +132,55 @@ def plane_stage(cfg, params, state, geo, wall_list=None, select=None):
     return out, springs, errors, seen, (_dense(flat, r.touching, C, P, False), _dense(flat, vn, C, P, 0))
 
 
-def mesh_stage(cfg, params, state, geo, select=None, seen=None):
-    """Triangle-mesh patches (dense over C x Q; at most a few candidate triangles each).
+def mesh_stage(cfg, params, state, geo, mesh_list=None, select=None, seen=None):
+    """Triangle-mesh patches, for the particles of ``mesh_list`` ((M,) slots within reach
+    of a patch at the last neighbour-list build, padded with C; see
+    :func:`jaxbreak.broadphase.contact_lists.broad_phase`), else for all C (at most a few
+    candidate triangles each).  The others cannot touch a patch: no force, springs dropped.
 
     Returns ``((force, torque, cf, n_contacts), springs (C, Q, 3), errors, contacts,
     (touching (C, Q), approach speed (C, Q) [m/s]))`` (``contacts``: ``seen`` with the
     patches' columns P.. filled, see :func:`plane_stage`).
     """
     walls, P = params.walls, cfg.n_planes
+    C, Q = state.capacity, walls.n_patches
+    if mesh_list is None:
+        part = None
+        take = lambda x: x
+    else:   # the listed particles' rows (a row of zeros for the padding, masked as dead)
+        part = mesh_list
+        take = lambda x: None if x is None else pad_row(x)[part]
+    pos, radius, is_sphere, alive = take(state.position), take(geo.radius), take(geo.is_sphere), take(state.alive)
+    material, vel, omega, mass = take(state.material_id), take(state.velocity), take(state.angular_velocity), take(
+        state.mass)
     depth, normal, point, mesh_overflow = mesh_contacts(
-        walls, state.position, geo.radius, geo.is_sphere, geo.rotation, state.shape_id,
+        walls, pos, radius, is_sphere, take(geo.rotation), take(state.shape_id),
         params.shapes.features if cfg.has_polyhedra else None)
     errors = state.errors | jnp.where(mesh_overflow, ErrorCode.MESH_OVERFLOW, 0).astype(jnp.int32)
-    share = params.pairs.overlap_share[walls.patch_material[None, :], state.material_id[:, None]]
-    point = sphere_contact_point(point, state.position[:, None, :], geo.radius[:, None], geo.is_sphere[:, None],
-                                 depth, normal, share)
-    depth = jnp.where(state.alive[:, None], depth, -1)
+    share = params.pairs.overlap_share[walls.patch_material[None, :], material[:, None]]
+    point = sphere_contact_point(point, pos[:, None, :], radius[:, None], is_sphere[:, None], depth, normal, share)
+    depth = jnp.where(alive[:, None], depth, -1)
     if walls.gated:
         depth = jnp.where(state.time < walls.patch_opens_at[None, :], depth, -1)
-    m_eff = jnp.broadcast_to(state.mass[:, None], depth.shape)
-    r_eff = jnp.broadcast_to(geo.radius[:, None], depth.shape)
-    r = respond(cfg.law, params.pairs, walls.patch_material[None, :], state.material_id[:, None], depth, normal,
+    m_eff = jnp.broadcast_to(mass[:, None], depth.shape)
+    r_eff = jnp.broadcast_to(radius[:, None], depth.shape)
+    r = respond(cfg.law, params.pairs, walls.patch_material[None, :], material[:, None], depth, normal,
                 point, Body(None, walls.patch_velocity[None], None),
-                Body(state.position[:, None, :], state.velocity[:, None, :], state.angular_velocity[:, None, :]),
-                m_eff, r_eff, state.wall_spring[:, P:], cfg.dt)
+                Body(pos[:, None, :], vel[:, None, :], omega[:, None, :]),
+                m_eff, r_eff, take(state.wall_spring[:, P:]), cfg.dt)
     out = (jnp.sum(r.force, axis=1), jnp.sum(r.torque_b, axis=1), jnp.sum(jnp.maximum(r.normal_force, 0), axis=1),
            jnp.sum(r.touching, axis=1, dtype=jnp.int32))
+    vn = approach_speed(normal, point, pos[:, None, :], vel[:, None, :], omega[:, None, :], walls.patch_velocity[None])
+    rows = jnp.arange(C, dtype=jnp.int32) if part is None else part
     if select is not None:
-        C, Q = depth.shape
-        part = jnp.repeat(jnp.arange(C, dtype=jnp.int32), Q)
-        wall = jnp.tile(P + jnp.arange(Q, dtype=jnp.int32), C)
-        seen = rec.wall_contacts(select, part, wall, rec.flat_response(r), C, cfg.n_walls, seen)
-    vn = approach_speed(normal, point, state.position[:, None, :], state.velocity[:, None, :],
-                        state.angular_velocity[:, None, :], walls.patch_velocity[None])
-    return out, r.spring, errors, seen, (r.touching, vn)
+        M = rows.shape[0]
+        seen = rec.wall_contacts(select, jnp.repeat(rows, Q), jnp.tile(P + jnp.arange(Q, dtype=jnp.int32), M),
+                                 rec.flat_response(r), C, cfg.n_walls, seen)
+    if part is None:
+        return out, r.spring, errors, seen, (r.touching, vn)
+    # back to the slots (each listed once; the padding row C is dropped)
+    scatter = lambda x: jnp.zeros((C,) + x.shape[1:], x.dtype).at[part].set(x, mode="drop")
+    return tuple(scatter(x) for x in out), scatter(r.spring), errors, seen, (scatter(r.touching), scatter(vn))
 
 
 def wall_stage(cfg, params, state, geo, pairs, forces: Forces, select=None):
@@ -181,7 +197,8 @@ def wall_stage(cfg, params, state, geo, pairs, forces: Forces, select=None):
         springs.append(s)
         contacts.append(c)
     if cfg.n_patches:
-        out, s, errors, seen, c = mesh_stage(cfg, params, state, geo, select, seen)
+        mesh_list = pairs.mesh_slots if pairs is not None else None
+        out, s, errors, seen, c = mesh_stage(cfg, params, state, geo, mesh_list, select, seen)
         forces, state = forces.add(*out), state.replace(errors=errors)
         springs.append(s)
         contacts.append(c)

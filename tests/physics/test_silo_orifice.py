@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from jaxbreak.broadphase.contact_lists import allocate_pairs
+from jaxbreak.broadphase.contact_lists import allocate_pairs, overflowed
 from jaxbreak.runner import run_steps
 from jaxbreak.world import materials as mat
 from jaxbreak.world.flow import OutletSpec
@@ -85,12 +85,12 @@ def counts(floor):
     for seed in range(SEEDS):
         state = scene.make_state(capacity=N, position=charge(seed), seed=seed)
         pairs = allocate_pairs(scene, params, state, max_neighbors=16, cell_capacity=16, active_capacity=4 * N,
-                               candidate_capacity=8 * N, wall_capacity=4 * N)
+                               candidate_capacity=8 * N, wall_capacity=8 * N, mesh_capacity=N)
         # 4 500 steps a run: faster code pays for its slower compile (XLA level 1: the whole
         # test 48 s instead of 217 s at the suite's level 0)
-        state, _, rec = run_steps(cfg, params, state, round(T / scene.dt), pairs=pairs, record=discharged,
+        state, lists, rec = run_steps(cfg, params, state, round(T / scene.dt), pairs=pairs, record=discharged,
                                   compiler_options={"xla_backend_optimization_level": 1})
-        assert int(state.errors) == 0                      # no list overflowed, nothing escaped
+        assert int(state.errors) == 0 and not bool(overflowed(lists))   # no list overflowed, nothing escaped
         assert int(state.flow.out_count.sum()) + int(state.alive.sum()) == N
         out.append(int(np.asarray(rec)[-1]))
     return np.array(out, float)

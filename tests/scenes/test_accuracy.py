@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from jaxbreak.runner import compiler_options
 from jaxbreak.scenes.impact25 import ImpactOptions, impact_scene, run_impact
 
 # Small: 2 particles per replicate.  Draft: 48 replicates (for the 1/sqrt(R) test); fine: the
@@ -16,8 +17,11 @@ N, R_DRAFT, R_FINE, GROUP = 2, 48, 6, 8
 
 @pytest.fixture(scope="module")
 def runs():
-    draft = run_impact(ImpactOptions(accuracy="draft", n_particles=N, replicates=R_DRAFT))
-    fine = run_impact(ImpactOptions(accuracy="fine", n_particles=N, replicates=R_FINE))
+    # long runs (fine: 3 200 steps in float64): compiled at XLA level 1 inside the suite's
+    # level 0, which compiles fast but runs ~4.5x slower (the same results)
+    with compiler_options({"xla_backend_optimization_level": 1}):
+        draft = run_impact(ImpactOptions(accuracy="draft", n_particles=N, replicates=R_DRAFT))
+        fine = run_impact(ImpactOptions(accuracy="fine", n_particles=N, replicates=R_FINE))
     return draft, fine
 
 
