@@ -182,12 +182,19 @@ def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=No
     return _build_wall_list(params, pstate, state.position, jnp.asarray(radius), state.alive)
 
 
+def _compacted(mask, capacity: int, bit):
+    """``(slots (capacity,), count, bit)``: :func:`~jaxbreak.core.compaction.compact_mask` of
+    ``mask`` (R, K), and the int32 overflow ``bit`` if more than ``capacity`` entries were
+    True (some were dropped), else 0."""
+    slots, count = compact_mask(mask, capacity)
+    return slots, count, jnp.where(count > capacity, bit, 0).astype(jnp.int32)
+
+
 def _candidate_list(idx, capacity: int):
     """``(candidates (L,), count, bit)``: the flat entries ``i K + k`` of the real pairs of a
     list ``idx`` (C, K), increasing, padded with C K, how many there are, and the int32
     ``CANDIDATE_OVERFLOW`` bit if that is more than L (some were dropped), else 0."""
-    candidates, count = compact_mask(idx < idx.shape[0], capacity)
-    return candidates, count, jnp.where(count > capacity, ErrorCode.CANDIDATE_OVERFLOW, 0).astype(jnp.int32)
+    return _compacted(idx < idx.shape[0], capacity, ErrorCode.CANDIDATE_OVERFLOW)
 
 
 def _build_wall_list(params, pstate: PairState, position, radius, alive) -> PairState:
@@ -196,19 +203,18 @@ def _build_wall_list(params, pstate: PairState, position, radius, alive) -> Pair
     # entries that can touch before the next build: no particle moves more than skin/2
     # between builds, and the walls do not move (lists are off with moving walls)
     margin = 0.5 * pstate.nbrs.config.skin
+    error = pstate.nbrs.error
     if pstate.wall_slots is not None:
-        reach = plane_reach(params.walls, position, radius, alive, margin)
-        slots, count = compact_mask(reach, pstate.wall_slots.shape[0])
-        bit = jnp.where(count > slots.shape[0], ErrorCode.WALL_LIST_OVERFLOW, 0).astype(jnp.int32)
-        pstate = dataclasses.replace(pstate, wall_slots=slots, max_wall=jnp.maximum(pstate.max_wall, count),
-                                     nbrs=dataclasses.replace(pstate.nbrs, error=pstate.nbrs.error | bit))
+        slots, count, bit = _compacted(plane_reach(params.walls, position, radius, alive, margin),
+                                       pstate.wall_slots.shape[0], ErrorCode.WALL_LIST_OVERFLOW)
+        pstate = dataclasses.replace(pstate, wall_slots=slots, max_wall=jnp.maximum(pstate.max_wall, count))
+        error = error | bit
     if pstate.mesh_slots is not None:
-        near = mesh_reach(params.walls, position, radius, alive, margin)
-        slots, count = compact_mask(near[:, None], pstate.mesh_slots.shape[0])
-        bit = jnp.where(count > slots.shape[0], ErrorCode.MESH_LIST_OVERFLOW, 0).astype(jnp.int32)
-        pstate = dataclasses.replace(pstate, mesh_slots=slots, max_mesh=jnp.maximum(pstate.max_mesh, count),
-                                     nbrs=dataclasses.replace(pstate.nbrs, error=pstate.nbrs.error | bit))
-    return pstate
+        slots, count, bit = _compacted(mesh_reach(params.walls, position, radius, alive, margin)[:, None],
+                                       pstate.mesh_slots.shape[0], ErrorCode.MESH_LIST_OVERFLOW)
+        pstate = dataclasses.replace(pstate, mesh_slots=slots, max_mesh=jnp.maximum(pstate.max_mesh, count))
+        error = error | bit
+    return dataclasses.replace(pstate, nbrs=dataclasses.replace(pstate.nbrs, error=error))
 
 
 def reallocate_pairs(scene, params, state, old: PairState, start: PairState | None = None,

@@ -28,14 +28,18 @@ def mesh_reach(walls, position, bounding_radius, alive, margin=0.0):
     particles whose mesh contacts (:func:`mesh_contacts`) can be non-empty while none moves
     more than ``margin``.  C x T closest points: for a list selected at neighbour-list
     builds, not every step."""
-    tri = walls.tri
-    if tri.shape[0] == 0:
+    if walls.tri.shape[0] == 0:
         return jnp.zeros(position.shape[:1], bool)
-    closest = jax.vmap(lambda p: jax.vmap(lambda t: nph.closest_point_triangle(p, t))(tri))(position)   # (C, T, 3)
-    d = closest - position[:, None, :]
-    dist2 = d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1] + d[..., 2] * d[..., 2]
-    reach = (1 + CANDIDATE_MARGIN) * jnp.asarray(bounding_radius) + jnp.asarray(margin)
-    return jnp.asarray(alive) & jnp.any(dist2 < (reach * reach)[:, None], axis=1)
+    dist = _triangle_distances(walls.tri, position)
+    radius = jnp.asarray(bounding_radius)
+    reach = radius + CANDIDATE_MARGIN * radius + jnp.asarray(margin)   # mesh_contacts' candidates + margin
+    return jnp.asarray(alive) & jnp.any(dist < reach[:, None], axis=1)
+
+
+def _triangle_distances(tri, position):
+    """(C, T) [m]: the distance of each particle centre to each triangle (T, 3, 3)."""
+    closest = jax.vmap(lambda p: jax.vmap(lambda t: nph.closest_point_triangle(p, t))(tri))(position)  # (C,T,3)
+    return jnp.linalg.norm(closest - position[:, None, :], axis=-1)
 
 
 def mesh_contacts(walls, position, radius, is_sphere, rotation=None, shape_id=None, features=None,
@@ -48,8 +52,7 @@ def mesh_contacts(walls, position, radius, is_sphere, rotation=None, shape_id=No
     tri = walls.tri                                        # (T, 3, 3)
     T, Q = tri.shape[0], walls.n_patches
     k = min(max_triangles, T)
-    closest = jax.vmap(lambda p: jax.vmap(lambda t: nph.closest_point_triangle(p, t))(tri))(position)  # (C,T,3)
-    dist = jnp.linalg.norm(closest - position[:, None, :], axis=-1)
+    dist = _triangle_distances(tri, position)
     margin = CANDIDATE_MARGIN * radius[:, None]
     cand = dist < radius[:, None] + margin
     overflow = jnp.any(jnp.sum(cand, axis=1) > k)

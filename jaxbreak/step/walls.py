@@ -171,8 +171,8 @@ def mesh_stage(cfg, params, state, geo, mesh_list=None, select=None, seen=None):
     out = (jnp.sum(r.force, axis=1), jnp.sum(r.torque_b, axis=1), jnp.sum(jnp.maximum(r.normal_force, 0), axis=1),
            jnp.sum(r.touching, axis=1, dtype=jnp.int32))
     vn = approach_speed(normal, point, pos[:, None, :], vel[:, None, :], omega[:, None, :], walls.patch_velocity[None])
-    rows = jnp.arange(C, dtype=jnp.int32) if part is None else part
     if select is not None:
+        rows = jnp.arange(C, dtype=jnp.int32) if part is None else part
         M = rows.shape[0]
         seen = rec.wall_contacts(select, jnp.repeat(rows, Q), jnp.tile(P + jnp.arange(Q, dtype=jnp.int32), M),
                                  rec.flat_response(r), C, cfg.n_walls, seen)
