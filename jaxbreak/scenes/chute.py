@@ -341,15 +341,26 @@ def wall_impact_summary(scene, state) -> dict:
     return out
 
 
+#: the first slot window holds the particles expected over this much simulated time [s]:
+#: the window grows on demand as the feed fills it (one re-run of a chunk per doubling),
+#: and every step costs its window's slots, so a window sized for the end of a long run
+#: would make every early step pay for it (1 s at 10 kg/s with breakage: 4096 slots from
+#: step 0, 10 ms a step on 2 cores while the chute held a handful of particles)
+FIRST_WINDOW_HORIZON = 0.1
+
+
 def _initial_capacity(scene, opts) -> int:
-    """Slots for the particles expected in the domain at the end (fed mass over the mean
-    particle mass, times the expected fragments of a drop-height impact with breakage)."""
+    """Slots for the particles expected in the domain over the first
+    :data:`FIRST_WINDOW_HORIZON` seconds (fed mass over the mean particle mass; times the
+    fragments a drop-height impact is expected to make where the first particles reach the
+    lower belt within that time)."""
     rho = scene.materials[0].density
     m = np.array([scene.all_shapes[s].volume * rho for s in scene.feed.shape_ids])
     w = np.array(scene.feed.mass_fractions)
-    n = opts.mass_flow * opts.duration * float(np.sum(w / m))
+    horizon = min(opts.duration, FIRST_WINDOW_HORIZON)
+    n = opts.mass_flow * horizon * float(np.sum(w / m))
     factor = 1.0
-    if opts.breakage:
+    if opts.breakage and horizon >= math.sqrt(2 * opts.drop_height / 9.81):
         factor = max(scene.breakage.expected_fragments(9.81 * opts.drop_height, shape=s) for s in scene.feed.shape_ids)
     return capacity_bucket(math.ceil(1.25 * n * factor) + 8)
 
