@@ -455,6 +455,12 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
             cfg = dataclasses.replace(cfg, wall_capacity=_grown_capacity(cfg.wall_capacity,
                                                                          auto_wall_capacity(new_state)))
             grew = True
+        for bit, field in ((ErrorCode.RIM_OVERFLOW, "rim_capacity"), (ErrorCode.MESH_SAT_OVERFLOW, "mesh_sat_capacity")):
+            if (new_bits & bit) and getattr(cfg, field) is not None:
+                # more pairs needed an exact SAT fallback (a free rim, a patch boundary)
+                # than its list held: twice as long
+                cfg = dataclasses.replace(cfg, **{field: 2 * getattr(cfg, field)})
+                grew = True
         needed = None
         for bit, field, k in ((ErrorCode.PAIR_BUCKET_OVERFLOW, "pair_capacity", 0),
                               (ErrorCode.SAT_OVERFLOW, "sat_capacity", 1)):

@@ -40,6 +40,8 @@ class ErrorCode(enum.IntFlag):
     SAT_OVERFLOW = 16384       # more pairs of one size class left by the facing faces than its full-SAT capacity
     CANDIDATE_OVERFLOW = 32768  # more real pairs in the neighbour list than its compacted candidate list holds
     MESH_LIST_OVERFLOW = 65536  # mesh-list capacity exceeded (particles within reach of a mesh patch)
+    RIM_OVERFLOW = 131072      # more polyhedra across a free rim of a rectangle than the rim fallback evaluates
+    MESH_SAT_OVERFLOW = 262144  # more polyhedron-triangle pairs at patch boundaries than the mesh SAT list holds
 
 
 _TEXT = {
@@ -60,6 +62,9 @@ _TEXT = {
                             "full-SAT capacity",
     ErrorCode.CANDIDATE_OVERFLOW: "candidate-list capacity exceeded (pairs of the neighbour list)",
     ErrorCode.MESH_LIST_OVERFLOW: "mesh-list capacity exceeded (particles within reach of a mesh patch)",
+    ErrorCode.RIM_OVERFLOW: "more polyhedra across a free rim of a rectangle than the rim fallback evaluates",
+    ErrorCode.MESH_SAT_OVERFLOW: "more polyhedron-triangle pairs at mesh patch boundaries than the mesh SAT list "
+                                 "holds",
     ErrorCode.RECORD_OVERFLOW: "a recorded particle had more pair contacts than contact_record's max_pairs "
                                "(raise max_pairs)",
 }
@@ -76,7 +81,7 @@ LIST_OVERFLOW = (ErrorCode.NEIGHBOR_OVERFLOW | ErrorCode.CELL_OVERFLOW | ErrorCo
                  | ErrorCode.MESH_LIST_OVERFLOW)
 #: Bits the runner can clear by growing a static capacity and re-running the chunk.
 RETRYABLE = (LIST_OVERFLOW | ErrorCode.WALL_OVERFLOW | ErrorCode.SLOT_OVERFLOW | ErrorCode.PAIR_BUCKET_OVERFLOW
-             | ErrorCode.SAT_OVERFLOW)
+             | ErrorCode.SAT_OVERFLOW | ErrorCode.RIM_OVERFLOW | ErrorCode.MESH_SAT_OVERFLOW)
 #: Informational bits.
 WARNING = ErrorCode.OUTSIDE_GRID
 

@@ -12,17 +12,23 @@ Bounded rectangles have edges: a sphere past a free rim touches the closest poin
 face (edge and corner contacts, normal through that point); a polyhedron is held by its
 vertices over the face (those hanging past a free rim do not count).  Edges shared with a
 coplanar rectangle (seams of a tiled floor, ``WallTable.plane_open``) give no edge contact:
-the neighbour has the face contact.  Not modelled: a rim edge cutting into a polyhedron's
-face with no vertex over the plate (the mesh stage's SAT fallback covers that for patches).
+the neighbour has the face contact.  A rim edge cutting into a polyhedron's face with no
+vertex over the plate (a particle tipping over the end of a belt) is found by
+:func:`rim_candidates` and evaluated exactly by :func:`rim_contacts` (the separating-axis
+test against the rectangle's two triangles, as the mesh patches' fallback), on a short
+compacted list in the wall stage.
 """
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from jaxbreak.core.compaction import compact_mask
 from jaxbreak.core.quaternion import matvec
+from jaxbreak.physics import narrowphase as nph
 
-__all__ = ["plane_contacts", "plane_entries", "plane_heights", "plane_reach", "world_vertices"]
+__all__ = ["plane_contacts", "plane_entries", "plane_heights", "plane_reach", "rectangle_triangles", "rim_candidates",
+           "rim_contacts", "world_vertices"]
 
 
 def world_vertices(position, rotation, body_vertices):
@@ -104,6 +110,20 @@ def _infinite_plane_contacts(walls, plane, position, radius, is_sphere, vertices
             jnp.where(is_sphere[:, None], sphere_point, poly_point))
 
 
+def _beyond(half, is_open, a, b):
+    """(past any edge, past a free rim, past a seam) of in-plane coordinates ``a``, ``b``
+    (E,) or (E, V) of rectangles with half extents ``half`` (E, 2) and free rims
+    ``is_open`` (E, 4) (+u, -u, +v, -v)."""
+    shape = (half.shape[0],) + (1,) * (a.ndim - 1)
+    hu, hv = half[:, 0].reshape(shape), half[:, 1].reshape(shape)
+    past = (a > hu, a < -hu, b > hv, b < -hv)
+    op = [is_open[:, k].reshape(shape) for k in range(4)]
+    rim = (past[0] & op[0]) | (past[1] & op[1]) | (past[2] & op[2]) | (past[3] & op[3])
+    # a point exactly on a seam belongs to one tile only: the + sides are half-open
+    seam = ((a >= hu) & ~op[0]) | (past[1] & ~op[1]) | ((b >= hv) & ~op[2]) | (past[3] & ~op[3])
+    return past[0] | past[1] | past[2] | past[3], rim, seam
+
+
 def plane_contacts(walls, plane, position, radius, is_sphere, vertices=None, n_vertices=None):
     """Contacts of a flat list of E particle-plane entries.
 
@@ -128,16 +148,7 @@ def plane_contacts(walls, plane, position, radius, is_sphere, vertices=None, n_v
     rel_c = position - c
     a_c, b_c = _dot3(rel_c, u), _dot3(rel_c, v)
 
-    def beyond(a, b):
-        """(past any edge, past an open rim, past a seam) of in-plane coordinates (E,) or (E, V)."""
-        shape = (half.shape[0],) + (1,) * (a.ndim - 1)
-        hu, hv = half[:, 0].reshape(shape), half[:, 1].reshape(shape)
-        past = (a > hu, a < -hu, b > hv, b < -hv)
-        op = [is_open[:, k].reshape(shape) for k in range(4)]
-        rim = (past[0] & op[0]) | (past[1] & op[1]) | (past[2] & op[2]) | (past[3] & op[3])
-        # a point exactly on a seam belongs to one tile only: the + sides are half-open
-        seam = ((a >= hu) & ~op[0]) | (past[1] & ~op[1]) | ((b >= hv) & ~op[2]) | (past[3] & ~op[3])
-        return past[0] | past[1] | past[2] | past[3], rim, seam
+    beyond = lambda a, b: _beyond(half, is_open, a, b)
 
     # Spheres: the closest point of the bounded face (face, edge or corner contact).  Past a
     # free rim the contact is with the rim itself: depth R - |x - q|, normal (x - q)/|x - q|,
@@ -188,3 +199,64 @@ def plane_contacts(walls, plane, position, radius, is_sphere, vertices=None, n_v
     ok = ok & ~(bounded & (height < 0))
     depth = jnp.where(ok, depth, -jnp.ones_like(depth))
     return depth, normal, point
+
+
+def rim_candidates(walls, plane, position, bounding_radius, is_sphere, depth, vertices, n_vertices=None):
+    """(E,) bool: the polyhedron entries the vertex rule of :func:`plane_contacts` leaves
+    without a contact (``depth`` <= 0) that can still touch the plate through a free rim —
+    a rim edge cutting into one of the particle's faces with no vertex over the plate (a
+    particle tipping over the end of a belt).  Such an entry: a bounded rectangle (both
+    extents finite), centroid on the free side, a free rim within the bounding radius of
+    the centroid, and a vertex below the plate's plane.  :func:`rim_contacts` evaluates them."""
+    n, c = walls.plane_normal[plane], walls.plane_point[plane]
+    u, v, half, is_open = walls.plane_u[plane], walls.plane_v[plane], walls.plane_half[plane], walls.plane_open[plane]
+    rel = position - c
+    height, a, b = _dot3(rel, n), _dot3(rel, u), _dot3(rel, v)
+    hu, hv = half[:, 0], half[:, 1]
+    finite = jnp.isfinite(hu) & jnp.isfinite(hv)
+    hu_f, hv_f = jnp.where(finite, hu, 0), jnp.where(finite, hv, 0)
+    # squared in-plane distance of the centroid to each rim segment (+u, -u, +v, -v)
+    along_v = (b - jnp.clip(b, -hv_f, hv_f)) ** 2
+    along_u = (a - jnp.clip(a, -hu_f, hu_f)) ** 2
+    rims = jnp.stack([(a - hu_f) ** 2 + along_v, (a + hu_f) ** 2 + along_v,
+                      (b - hv_f) ** 2 + along_u, (b + hv_f) ** 2 + along_u], -1)
+    near = jnp.any(is_open & (rims + (height * height)[:, None] < (bounding_radius * bounding_radius)[:, None]), -1)
+    pen = _dot3(c, n)[:, None] - _dot3(vertices, n[:, None, :])          # (E, V) below the plane
+    if n_vertices is not None:
+        pen = jnp.where(jnp.arange(pen.shape[1], dtype=jnp.int32)[None, :] < n_vertices[:, None], pen, -1)
+    return (~is_sphere) & finite & (height >= 0) & near & (depth <= 0) & jnp.any(pen > 0, -1)
+
+
+def rectangle_triangles(walls, plane):
+    """(E, 2, 3, 3): the two triangles (corners −−, +−, ++ and −−, ++, −+ in (u, v)) of
+    the bounded rectangles ``plane`` (E,) (both extents finite)."""
+    c, u, v, half = walls.plane_point[plane], walls.plane_u[plane], walls.plane_v[plane], walls.plane_half[plane]
+    du, dv = half[:, :1] * u, half[:, 1:] * v
+    mm, pm, pp, mp = c - du - dv, c + du - dv, c + du + dv, c - du + dv
+    return jnp.stack([jnp.stack([mm, pm, pp], 1), jnp.stack([mm, pp, mp], 1)], 1)
+
+
+def rim_contacts(walls, plane, features):
+    """Exact contacts of R polyhedron entries with their rectangles (the rim fallback of
+    :func:`rim_candidates`): the separating-axis contact with each of the rectangle's two
+    triangles (:func:`~jaxbreak.physics.narrowphase.polyhedron_triangle`, as the mesh
+    patches' fallback at a patch boundary), the deeper one, with its intersection point
+    (on the rim where the rim cuts a face).  A contact whose point lies
+    past a seam belongs to the coplanar neighbour and is dropped.
+
+    Args: plane (R,);  features: the entries' world-frame feature dicts (leading axis R).
+    Returns depth (R,) [m] (<= 0: none), normal (R, 3) (from the plate into the particle),
+    point (R, 3) [m]."""
+    tris = rectangle_triangles(walls, plane)                                      # (R, 2, 3, 3)
+    # the intersection point (the rim's clipped segment counts): the vertex candidates alone
+    # have none for a rim inside a face, and would put the point between rim and face centre
+    d, nrm, pt = jax.vmap(lambda f, ts: jax.vmap(lambda t: nph.polyhedron_triangle(
+        f, t, contact_point="intersection"))(ts))(features, tris)                  # (R, 2), (R, 2, 3)
+    best = jnp.argmax(d, axis=1)
+    depth = jnp.take_along_axis(d, best[:, None], 1)[:, 0]
+    normal = jnp.take_along_axis(nrm, best[:, None, None], 1)[:, 0]
+    point = jnp.take_along_axis(pt, best[:, None, None], 1)[:, 0]
+    rel = point - walls.plane_point[plane]
+    _, _, seam = _beyond(walls.plane_half[plane], walls.plane_open[plane],
+                         _dot3(rel, walls.plane_u[plane]), _dot3(rel, walls.plane_v[plane]))
+    return jnp.where(seam, -jnp.ones_like(depth), depth), normal, point

@@ -3,13 +3,16 @@ triangle-mesh patches on a list of the particles near them (else dense over part
 patches)."""
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from jaxbreak.core import quaternion as quat
 from jaxbreak.core.compaction import compact_mask, pad_row
 from jaxbreak.core.errors import ErrorCode
 from jaxbreak.physics.meshes import mesh_contacts
-from jaxbreak.physics.planes import plane_contacts, plane_entries, plane_reach, world_vertices
+from jaxbreak.physics import narrowphase as nph
+from jaxbreak.physics.planes import (plane_contacts, plane_entries, plane_reach, rim_candidates, rim_contacts,
+                                     world_vertices)
 from jaxbreak.physics.response import Body, accumulate, respond
 from jaxbreak.step import contacts as rec
 from jaxbreak.step.forces import Forces
@@ -27,7 +30,8 @@ def approach_speed(normal, point, position, velocity, angular_velocity, wall_vel
 
 def _plane_entries_response(cfg, params, state, geo, part, plane, flat, vertices, n_vertices):
     """Contacts and response of the particle-plane entries ``part``/``plane``/``flat``:
-    ``(response, approach speed)``."""
+    ``(response, approach speed, rim overflow)`` (the last: more entries needed the rim
+    fallback than ``cfg.rim_capacity``)."""
     walls = params.walls
     C, P = state.capacity, cfg.n_planes
     take = lambda x: pad_row(x)[part]
@@ -35,17 +39,53 @@ def _plane_entries_response(cfg, params, state, geo, part, plane, flat, vertices
     radius = take(geo.radius)
     mat_w, mat_p = walls.plane_material[plane], take(state.material_id)
     is_sphere = take(geo.is_sphere)
-    depth, normal, point = plane_contacts(walls, plane, pos, radius, is_sphere, vertices, n_vertices)
-    point = sphere_contact_point(point, pos, radius, is_sphere, depth, normal, params.pairs.overlap_share[mat_w, mat_p])
-    depth = jnp.where(take(state.alive), depth, -1)
+    alive = take(state.alive)
     if walls.gated:   # an open gate is gone: no contact (its springs end)
-        depth = jnp.where(state.time < walls.plane_opens_at[plane], depth, -1)
+        alive = alive & (state.time < walls.plane_opens_at[plane])
+    depth, normal, point = plane_contacts(walls, plane, pos, radius, is_sphere, vertices, n_vertices)
+    rim_overflow = jnp.zeros((), bool)
+    if cfg.rim_capacity is not None and vertices is not None:
+        depth, normal, point, rim_overflow = _rim_fallback(cfg, params, state, geo, part, plane, pos, radius,
+                                                           is_sphere, alive, depth, normal, point, vertices,
+                                                           n_vertices)
+    point = sphere_contact_point(point, pos, radius, is_sphere, depth, normal, params.pairs.overlap_share[mat_w, mat_p])
+    depth = jnp.where(alive, depth, -1)
     spring = pad_row(state.wall_spring[:, :P].reshape(C * P, 3))[flat]
     vel, omega = take(state.velocity), take(state.angular_velocity)
     r = respond(cfg.law, params.pairs, mat_w, mat_p, depth, normal, point,
                 Body(None, walls.plane_velocity[plane], None), Body(pos, vel, omega),
                 take(state.mass), radius, spring, cfg.dt)
-    return r, approach_speed(normal, point, pos, vel, omega, walls.plane_velocity[plane])
+    return r, approach_speed(normal, point, pos, vel, omega, walls.plane_velocity[plane]), rim_overflow
+
+
+def _rim_fallback(cfg, params, state, geo, part, plane, pos, radius, is_sphere, alive, depth, normal, point,
+                  vertices, n_vertices):
+    """The entries :func:`~jaxbreak.physics.planes.rim_candidates` finds (a free rim
+    cutting into a polyhedron with no vertex over the plate), at most ``cfg.rim_capacity``
+    of them compacted, given their exact rectangle contact
+    (:func:`~jaxbreak.physics.planes.rim_contacts`): ``(depth, normal, point, overflow)``."""
+    walls = params.walls
+    # (the list's padding, particle C, gathers particle 0's rows: not a candidate)
+    cand = rim_candidates(walls, plane, pos, radius, is_sphere, depth, vertices, n_vertices) & alive & (
+        part < state.capacity)
+    E = cand.shape[0]
+    idx, count = compact_mask(cand[:, None], cfg.rim_capacity)                  # (R,) entries, padded E
+
+    def evaluate(contacts):
+        depth, normal, point = contacts
+        sid = pad_row(state.shape_id)[pad_row(part)[idx]]
+        feats = {key: f[sid] for key, f in params.shapes.features.items()}
+        world = jax.vmap(nph.transform_features)(feats, pad_row(geo.rotation)[pad_row(part)[idx]],
+                                                 pad_row(pos)[idx])
+        d, n, p = rim_contacts(walls, pad_row(plane)[idx], world)
+        keep = jnp.where((idx < E) & (d > 0), idx, E)                            # drop the misses
+        return depth.at[keep].set(d, mode="drop"), normal.at[keep].set(n, mode="drop"), point.at[keep].set(
+            p, mode="drop")
+
+    # the SATs only in steps with a candidate (most steps have none: a rim is crossed
+    # briefly); the result is the same either way
+    depth, normal, point = jax.lax.cond(count > 0, evaluate, lambda c: c, (depth, normal, point))
+    return depth, normal, point, count > cfg.rim_capacity
 
 
 def _dense(flat, values, C, P, fill):
@@ -83,7 +123,9 @@ def bucketed_plane_stage(cfg, params, state, geo, select=None):
         part, plane = jnp.where(flat < C * P, flat // P, C), flat % P
         sid = pad_row(state.shape_id)[part]
         verts = world_vertices(pad_row(state.position)[part], pad_row(geo.rotation)[part], shapes.bucket_vertices[b][sid])
-        r, vn = _plane_entries_response(cfg, params, state, geo, part, plane, flat, verts, shapes.n_vertices[sid])
+        r, vn, rim_overflow = _plane_entries_response(cfg, params, state, geo, part, plane, flat, verts,
+                                                      shapes.n_vertices[sid])
+        errors = errors | jnp.where(rim_overflow, ErrorCode.RIM_OVERFLOW, 0).astype(jnp.int32)
         out = accumulate(part, r.force, r.torque_b, r.normal_force, r.touching, C)
         totals = out if totals is None else tuple(a + x for a, x in zip(totals, out))
         springs = springs.at[flat].set(r.spring, mode="drop")      # buckets are disjoint
@@ -124,7 +166,8 @@ def plane_stage(cfg, params, state, geo, wall_list=None, select=None):
         else:   # the listed entries only (a few per cent of the slots in a heap)
             verts = world_vertices(pad_row(state.position)[part], pad_row(geo.rotation)[part], shapes.vertices[sid])
         n_verts = shapes.n_vertices[sid]
-    r, vn = _plane_entries_response(cfg, params, state, geo, part, plane, flat, verts, n_verts)
+    r, vn, rim_overflow = _plane_entries_response(cfg, params, state, geo, part, plane, flat, verts, n_verts)
+    errors = errors | jnp.where(rim_overflow, ErrorCode.RIM_OVERFLOW, 0).astype(jnp.int32)
     out = accumulate(part, r.force, r.torque_b, r.normal_force, r.touching, C)
     # entries not evaluated cannot touch: their springs are dropped (zero)
     springs = jnp.zeros((C * P, 3), r.spring.dtype).at[flat].set(r.spring, mode="drop").reshape(C, P, 3)
@@ -153,10 +196,11 @@ def mesh_stage(cfg, params, state, geo, mesh_list=None, select=None, seen=None):
     pos, radius, is_sphere, alive = take(state.position), take(geo.radius), take(geo.is_sphere), take(state.alive)
     material, vel, omega, mass = take(state.material_id), take(state.velocity), take(state.angular_velocity), take(
         state.mass)
-    depth, normal, point, mesh_overflow = mesh_contacts(
+    depth, normal, point, mesh_overflow, sat_overflow = mesh_contacts(
         walls, pos, radius, is_sphere, take(geo.rotation), take(state.shape_id),
-        params.shapes.features if cfg.has_polyhedra else None)
+        params.shapes.features if cfg.has_polyhedra else None, sat_capacity=cfg.mesh_sat_capacity)
     errors = state.errors | jnp.where(mesh_overflow, ErrorCode.MESH_OVERFLOW, 0).astype(jnp.int32)
+    errors = errors | jnp.where(sat_overflow, ErrorCode.MESH_SAT_OVERFLOW, 0).astype(jnp.int32)
     share = params.pairs.overlap_share[walls.patch_material[None, :], material[:, None]]
     point = sphere_contact_point(point, pos[:, None, :], radius[:, None], is_sphere[:, None], depth, normal, share)
     depth = jnp.where(alive[:, None], depth, -1)

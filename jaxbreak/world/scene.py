@@ -12,13 +12,22 @@ from typing import Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxbreak.world import materials as mat
 from jaxbreak.physics.laws import ContactLaw, PairLimits, get_law
 from jaxbreak.world.shapes import ShapeTable, ShapeTemplate, build_shape_table, vertex_buckets
-from jaxbreak.world.walls import Wall, WallTable, build_wall_table
+from jaxbreak.world.walls import Wall, WallTable, build_wall_table, open_edges
 
-__all__ = ["Effects", "StepConfig", "SceneParams", "Scene"]
+__all__ = ["Effects", "StepConfig", "SceneParams", "Scene", "RIM_CAPACITY", "MESH_SAT_CAPACITY"]
+
+#: first length of the rim-fallback list (polyhedra across a free rim of a rectangle, per
+#: step, :func:`jaxbreak.physics.planes.rim_candidates`; grown on ``RIM_OVERFLOW``): the few
+#: particles tipping over the end of a belt at a time
+RIM_CAPACITY = 8
+#: first length of the mesh stage's SAT list (polyhedron-triangle pairs edge-on at a patch
+#: boundary, per step; grown on ``MESH_SAT_OVERFLOW``)
+MESH_SAT_CAPACITY = 8
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,6 +73,11 @@ class StepConfig:
     feed: object | None = None          # jaxbreak.world.flow.FeedConfig
     outlet: tuple | None = None         # ((3,), (3,)) outlet box [m]
     impact_edges: tuple | None = None   # impact-energy bin edges [J] (wall-impact statistics)
+    rim_capacity: int | None = None     # polyhedron-rectangle entries given the exact rim contact per
+    #                                     step (None: no polyhedra or no free rim to find; the
+    #                                     runner grows it on RIM_OVERFLOW)
+    mesh_sat_capacity: int | None = None  # polyhedron-triangle pairs given the exact SAT per step
+    #                                       (edge-on at patch boundaries; None: every candidate)
 
     @property
     def n_walls(self) -> int:
@@ -232,7 +246,17 @@ class Scene:
             feed=self._feed_config if e.feed else None,
             outlet=self.outlet.box if e.outlet else None,
             impact_edges=self._impact_spec().energy_edges if e.impacts else None,
+            rim_capacity=RIM_CAPACITY if (e.walls and any(not s.is_sphere for s in shapes)
+                                          and self._has_free_rims()) else None,
+            mesh_sat_capacity=MESH_SAT_CAPACITY if (e.walls and any(not s.is_sphere for s in shapes)
+                                                    and any(w.kind == "mesh" for w in self.walls)) else None,
         )
+
+    def _has_free_rims(self) -> bool:
+        """Whether a bounded rectangle (both extents finite) has a free rim (not a seam)."""
+        planes = [w for w in self.walls if w.kind == "plane"]
+        finite = [bool(np.all(np.isfinite(w.half_extents))) for w in planes]
+        return any(f and bool(np.any(o)) for f, o in zip(finite, open_edges(planes))) if planes else False
 
     def _impact_spec(self):
         from jaxbreak.world.flow import ImpactSpec
@@ -272,7 +296,8 @@ class Scene:
         shapes = build_shape_table(self.all_shapes, dtype=self.dtype, class_names=self.class_names,
                                    buckets=self._vertex_buckets())
         has_mesh = self.effects.walls and any(w.kind == "mesh" for w in self.walls)
-        if (self.effects.particle_contact or has_mesh) and any(not s.is_sphere for s in self.all_shapes):
+        has_rims = self.effects.walls and self._has_free_rims()     # the rim fallback's SAT
+        if (self.effects.particle_contact or has_mesh or has_rims) and any(not s.is_sphere for s in self.all_shapes):
             from jaxbreak.physics.features import attach_features
             shapes = attach_features(shapes, self.all_shapes, dtype=self.dtype,
                                      pair_classes=self._pair_buckets()[1])
