@@ -366,7 +366,8 @@ def _add_chute(sub):
     p.add_argument("--out", default="chute.h5", help="HDF5 result file (docs/results_format.md)")
     p.add_argument("--png", default="chute.png",
                    help="3-D snapshot (particles as their polyhedra coloured by size, chute walls and belts), "
-                        "and the outlet PSD chart beside it (NAME_psd.png)")
+                        "and beside it the outlet PSD chart (NAME_psd.png), the wall impact energy spectra "
+                        "(NAME_impacts.png) and the walls coloured by impacts and breakage events (NAME_walls.png)")
     _add_outputs(p, O)
     _add_checkpoint(p)
     _add_accuracy(p)

@@ -1,4 +1,5 @@
-"""Pictures, written atomically: particle snapshots and the pattern library (paper Fig. 2)."""
+"""Pictures, written atomically: particle snapshots, the pattern library (paper Fig. 2), wall
+impact spectra and walls coloured by impacts or breakage events."""
 from __future__ import annotations
 
 
@@ -8,7 +9,8 @@ from jaxbreak.breakage.library import PatternLibrary
 from jaxbreak.core.files import save_png
 from jaxbreak.core.validation import finite_number as _finite
 
-__all__ = ["snapshot_png", "snapshot3d_png", "snapshot3d_polygons", "plot_library"]
+__all__ = ["snapshot_png", "snapshot3d_png", "snapshot3d_polygons", "plot_library", "impact_spectra_png",
+           "wall_map_png", "wall_values_by_triangle"]
 
 
 def snapshot_png(path: str, position, mass, alive, *, radius=None, title: str = "", mass_max=None,
@@ -241,4 +243,116 @@ def plot_library(library: PatternLibrary, path, *, shape=0, explode: float | Non
         ax = fig.add_subplot(1, 1 + len(pats), 2 + n, projection="3d")
         draw(ax, solids, f"{library.size_classes[p.class_index]} mm\n{p.n_fragments} fragments ({p.kind})")
     fig.subplots_adjust(left=0.0, right=1.0, bottom=0.0, top=0.86, wspace=0.0)
+    return save_png(fig, path, dpi=dpi)
+
+
+#: the three impact spectra of :func:`impact_spectra_png`: summary key, axis label, edges key
+_SPECTRA = (("normal_energy_J_histogram", "normal impact energy ½ m v_n² [J]", "edges_J"),
+            ("tangential_energy_J_histogram", "tangential impact energy ½ m v_t² [J]", "edges_J"),
+            ("normal_specific_energy_J_per_kg_histogram", "normal specific energy v_n²/2 [J/kg]", "edges_J_per_kg"))
+
+
+def impact_spectra_png(path: str, wall_impacts: dict, *, title: str = "", dpi: int = 110) -> str:
+    """Impact energy spectra per wall (what Rocky and EDEM call collision statistics): one
+    panel each for the normal and the tangential impact energy [J] and the normal specific
+    energy [J/kg] (the paper's Eq. 6), impacts per bin as a step line per wall group on a
+    logarithmic energy axis; the legend gives each group's impacts and breakage events.
+    Bins below the first and above the last edge are drawn at the ends.  Written atomically.
+
+    Args: ``wall_impacts``: the ``wall_impacts`` summary of a scene with impact statistics
+    (:func:`jaxbreak.scenes.chute.wall_impact_summary`)."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    groups = {k: g for k, g in wall_impacts.items() if "n_impacts" in g}
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4.2))
+    for ax, (key, label, edges_key) in zip(axes, _SPECTRA):
+        for name, g in groups.items():
+            h = g.get(key)
+            if h is None or not g["n_impacts"]:
+                continue
+            edges = np.asarray(h[edges_key], np.float64)
+            counts = np.concatenate([[h["below_first_edge"]], h["counts"], [h["above_last_edge"]]])
+            # the open end bins drawn one bin wide past the ends
+            lo, hi = edges[0] ** 2 / edges[1], edges[-1] ** 2 / edges[-2]
+            ax.stairs(counts, np.concatenate([[lo], edges, [hi]]),
+                      label=f"{name}: {g['n_impacts']} impacts, {g['n_breakage_events']} breakages")
+        ax.set_xscale("log")
+        ax.set_xlabel(label)
+        ax.set_ylabel("impacts per bin")
+        ax.grid(True, which="both", alpha=0.3)
+    handles, labels = axes[0].get_legend_handles_labels()
+    if handles:
+        axes[0].legend(fontsize=7, loc="upper left")
+    else:
+        for ax in axes:
+            ax.text(0.5, 0.5, "no wall impacts", ha="center", va="center", transform=ax.transAxes)
+    fig.suptitle(title)
+    fig.tight_layout()
+    return save_png(fig, path, dpi=dpi)
+
+
+def wall_values_by_triangle(geometry, values, wall_owner) -> np.ndarray:
+    """(T,) the per-wall ``values`` ((W,) in the wall table's order: planes first, then
+    mesh patches — the impact statistics' wall axis) of drawn wall triangles whose
+    ``wall_owner`` (T,) is an index into ``geometry.walls``."""
+    order = [k for k, w in enumerate(geometry.walls) if w.kind == "plane"] + [
+        k for k, w in enumerate(geometry.walls) if w.kind == "mesh"]
+    table = np.empty(len(geometry.walls), int)
+    table[order] = np.arange(len(order))
+    return np.asarray(values, np.float64)[table[np.asarray(wall_owner, int)]]
+
+
+def wall_map_png(path: str, geometry, panels: dict, *, title: str = "", box=None, elev: float = 25.0,
+                 azim: float = -60.0, dpi: int = 110, time: float | None = None) -> str:
+    """The walls coloured by per-wall values, one 3-D panel per entry of ``panels``
+    (label -> (W,) values in the wall table's order, e.g. impacts and breakage events per
+    wall and mesh patch), each with its colour bar (logarithmic where the values span a
+    decade or more); walls with 0 drawn light grey.  ``box``
+    (2, 3) [m]: the drawn region (default: every bounded wall's extent).  Written atomically."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    from jaxbreak.io.geometry import placed_walls, wall_surfaces
+
+    if box is None:
+        pts = []
+        for _, w in placed_walls(geometry.walls, time):
+            if w.kind == "mesh":
+                pts.append(np.asarray(w.triangles).reshape(-1, 3))
+            elif np.all(np.isfinite(w.half_extents)):
+                hu, hv = w.half_extents
+                pts.append(np.array([w.point + a * hu * w.u_axis + b * hv * w.v_axis for a in (-1, 1) for b in (-1, 1)]))
+        pts = np.concatenate(pts) if pts else np.array([[-0.5] * 3, [0.5] * 3])
+        box = np.stack([pts.min(0), pts.max(0)])
+    box = np.asarray(box, np.float64).reshape(2, 3)
+    points, tri, owner = wall_surfaces(geometry.walls, box, time=time)
+    polys = points[tri] if len(tri) else np.zeros((0, 3, 3))
+    fig = plt.figure(figsize=(6.5 * max(len(panels), 1), 6.5))
+    for i, (label, values) in enumerate(panels.items()):
+        ax = fig.add_subplot(1, max(len(panels), 1), i + 1, projection="3d")
+        v = wall_values_by_triangle(geometry, values, owner) if len(tri) else np.zeros(0)
+        top = max(float(v.max()) if len(v) else 0.0, 1.0)
+        cmap = plt.get_cmap("viridis")
+        # counts spanning decades (a belt's hundreds of impacts, a plate's few): a log scale
+        norm = matplotlib.colors.LogNorm(1.0, top) if top >= 10 else plt.Normalize(0.0, top)
+        colours = [(0.85, 0.85, 0.87, 0.35) if x <= 0 else (*cmap(norm(max(x, 1.0 if top >= 10 else x)))[:3], 0.9)
+                   for x in v]
+        if len(polys):
+            ax.add_collection3d(Poly3DCollection(polys, facecolors=colours, edgecolors=(0.3, 0.3, 0.35, 0.3),
+                                                 linewidths=0.2))
+        lo, hi = box
+        ax.set_xlim(lo[0], hi[0]), ax.set_ylim(lo[1], hi[1]), ax.set_zlim(lo[2], hi[2])
+        ax.set_box_aspect(tuple(np.maximum(hi - lo, 1e-9)))
+        ax.view_init(elev=elev, azim=azim)
+        ax.set_xlabel("x [m]"), ax.set_ylabel("y [m]"), ax.set_zlabel("z [m]")
+        sm = plt.cm.ScalarMappable(cmap=cmap, norm=norm)
+        fig.colorbar(sm, ax=ax, shrink=0.6, label=label)
+        ax.set_title(label)
+    fig.suptitle(title)
     return save_png(fig, path, dpi=dpi)

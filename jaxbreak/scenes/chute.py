@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import time
 
 import jax.numpy as jnp
@@ -309,27 +310,34 @@ def _fractions(d: dict) -> dict:
 
 
 def wall_impact_summary(scene, state) -> dict:
-    """Per wall group (source mesh or wall name): ``n_impacts``, the normal-energy histogram
-    (``edges_J`` (NB + 1,), ``counts`` (NB,) and the impacts below the first / above the last
-    edge), the summed impact energy [J], the breakage events attributed to the group (the
-    wall of the particle's last impact), and per patch the same counts where a group has
-    several walls; ``"none"``: breakage events of particles with no wall impact yet."""
+    """Per wall group (source mesh or wall name): ``n_impacts``, the histograms of the
+    normal and the tangential impact energy [J] and of the normal specific impact energy
+    [J/kg] (each: ``edges`` (NB + 1,), ``counts`` (NB,) and the impacts below the first /
+    above the last edge), the summed normal impact energy [J], the breakage events
+    attributed to the group (the wall of the particle's last impact), and per patch the
+    same counts where a group has several walls; ``"none"``: breakage events of particles
+    with no wall impact yet."""
     imp = state.impacts
-    edges = list(scene.impacts.energy_edges)
+    spec = scene.impacts
     names, groups = scene.wall_names, getattr(scene, "wall_groups", scene.wall_names)
     n = np.asarray(imp.n_impacts)
-    hist = np.asarray(imp.histogram)
+    hists = {"normal_energy_J_histogram": (np.asarray(imp.histogram), "edges_J", spec.energy_edges),
+             "tangential_energy_J_histogram": (np.asarray(imp.histogram_tangential), "edges_J", spec.energy_edges),
+             "normal_specific_energy_J_per_kg_histogram": (np.asarray(imp.histogram_specific), "edges_J_per_kg",
+                                                           spec.specific_edges)}
     esum = np.asarray(imp.energy_sum, np.float64)
     brk = np.asarray(imp.breakage)
     out = {}
     for w, (name, group) in enumerate(zip(names, groups)):
-        g = out.setdefault(group, {"n_impacts": 0, "normal_energy_J_histogram": {
-            "edges_J": edges, "counts": [0] * (len(edges) - 1), "below_first_edge": 0, "above_last_edge": 0},
-            "energy_sum_J": 0.0, "n_breakage_events": 0, "patches": {}})
-        h = g["normal_energy_J_histogram"]
-        h["counts"] = [a + int(b) for a, b in zip(h["counts"], hist[w, 1:-1])]
-        h["below_first_edge"] += int(hist[w, 0])
-        h["above_last_edge"] += int(hist[w, -1])
+        g = out.setdefault(group, {"n_impacts": 0, **{key: {unit: list(edges), "counts": [0] * (len(edges) - 1),
+                                                              "below_first_edge": 0, "above_last_edge": 0}
+                                                        for key, (_, unit, edges) in hists.items()},
+                                   "energy_sum_J": 0.0, "n_breakage_events": 0, "patches": {}})
+        for key, (hist, _, _) in hists.items():
+            h = g[key]
+            h["counts"] = [a + int(b) for a, b in zip(h["counts"], hist[w, 1:-1])]
+            h["below_first_edge"] += int(hist[w, 0])
+            h["above_last_edge"] += int(hist[w, -1])
         g["n_impacts"] += int(n[w])
         g["energy_sum_J"] += float(esum[w])
         g["n_breakage_events"] += int(brk[w])
@@ -341,28 +349,27 @@ def wall_impact_summary(scene, state) -> dict:
     return out
 
 
-#: the first slot window holds the particles expected over this much simulated time [s]:
-#: the window grows on demand as the feed fills it (one re-run of a chunk per doubling),
-#: and every step costs its window's slots, so a window sized for the end of a long run
-#: would make every early step pay for it (1 s at 10 kg/s with breakage: 4096 slots from
-#: step 0, 10 ms a step on 2 cores while the chute held a handful of particles)
-FIRST_WINDOW_HORIZON = 0.1
+#: the first slot window holds the particles expected in the whole run, but at most this
+#: many slots: every step costs its window's slots, so a long run's end-of-run window
+#: (1 s at 10 kg/s with breakage: 4096 slots) would make every early step pay for it (10 ms
+#: a step on 2 cores while the chute held a handful of particles); past it the window
+#: grows on demand as the feed fills it (a compile and the re-run of a chunk per doubling,
+#: which a short run's full-size window avoids: the 0.6 s sphere chute at 256 slots)
+FIRST_WINDOW_CAP = 256
 
 
 def _initial_capacity(scene, opts) -> int:
-    """Slots for the particles expected in the domain over the first
-    :data:`FIRST_WINDOW_HORIZON` seconds (fed mass over the mean particle mass; times the
-    fragments a drop-height impact is expected to make where the first particles reach the
-    lower belt within that time)."""
+    """Slots for the particles expected in the domain at the end (fed mass over the mean
+    particle mass, times the expected fragments of a drop-height impact with breakage), at
+    most :data:`FIRST_WINDOW_CAP`."""
     rho = scene.materials[0].density
     m = np.array([scene.all_shapes[s].volume * rho for s in scene.feed.shape_ids])
     w = np.array(scene.feed.mass_fractions)
-    horizon = min(opts.duration, FIRST_WINDOW_HORIZON)
-    n = opts.mass_flow * horizon * float(np.sum(w / m))
+    n = opts.mass_flow * opts.duration * float(np.sum(w / m))
     factor = 1.0
-    if opts.breakage and horizon >= math.sqrt(2 * opts.drop_height / 9.81):
+    if opts.breakage:
         factor = max(scene.breakage.expected_fragments(9.81 * opts.drop_height, shape=s) for s in scene.feed.shape_ids)
-    return capacity_bucket(math.ceil(1.25 * n * factor) + 8)
+    return min(capacity_bucket(math.ceil(1.25 * n * factor) + 8), FIRST_WINDOW_CAP)
 
 
 def run_chute(opts: ChuteOptions, *, output: str | None = None, png: str | None = None, progress=None,
@@ -433,8 +440,22 @@ def run_chute(opts: ChuteOptions, *, output: str | None = None, png: str | None 
         write_result(output, res, summary=summary, scene=scene)
     if png is not None:   # 3-D: particles as their polyhedra by size class, with the plate and walls
         from jaxbreak.io.geometry import scene_geometry
-        snapshot3d_png(png, scene_geometry(scene), final.position, final.orientation, final.shape_id, final.alive,
+        from jaxbreak.io.plots import impact_spectra_png, wall_map_png
+
+        geometry = scene_geometry(scene)
+        snapshot3d_png(png, geometry, final.position, final.orientation, final.shape_id, final.alive,
                        title=f"chute t = {float(final.time):.2f} s", time=float(final.time))
+        # the impact statistics drawn beside it: spectra per wall, walls coloured by impacts
+        # and by breakage events
+        stem, ext = os.path.splitext(png)
+        summary["impacts_png"] = impact_spectra_png(f"{stem}_impacts{ext or '.png'}", summary["wall_impacts"],
+                                                    title=f"chute wall impacts, t = {float(final.time):.2f} s")
+        W = len(scene.walls)
+        summary["walls_png"] = wall_map_png(
+            f"{stem}_walls{ext or '.png'}", geometry,
+            {"impacts per wall": np.asarray(final.impacts.n_impacts)[:W],
+             "breakage events per wall (last impact)": np.asarray(final.impacts.breakage)[:W]},
+            title=f"chute t = {float(final.time):.2f} s", time=float(final.time))
     if vtk is not None:
         from jaxbreak.io.geometry import scene_geometry
         from jaxbreak.io.vtk import write_vtk_runs

@@ -4,7 +4,10 @@ An impact on wall w is the start of a particle-wall contact: the pair (i, w) did
 in the previous step's wall stage and touches now (depth > 0).  Each impact is counted
 once, with the energy ``½ m_i v_n²`` [J], v_n the approach speed of the contact point along
 the wall normal at the first touching step (relative to a moving wall), into a histogram
-of ``cfg.impact_edges`` per wall (one bin below the first edge, one above the last).
+of ``cfg.impact_edges`` per wall (one bin below the first edge, one above the last); the
+tangential energy ``½ m_i v_t²`` (v_t the contact point's sliding speed then) into a second
+histogram of the same edges, and the normal specific energy ``v_n²/2`` [J/kg] (the
+paper's Eq. 6) into one of ``cfg.impact_specific_edges``.
 Breakage events are attributed to the wall of the breaking particle's last impact (a
 fragment keeps its parent's slot for fragment 0 only; the other fragments start with no
 wall, so a later breakage of theirs counts under "none" until they hit a wall).
@@ -19,28 +22,36 @@ import jax.numpy as jnp
 __all__ = ["impact_update", "attribute_breakage"]
 
 
-def impact_update(cfg, state, touching, speed):
+def impact_update(cfg, state, touching, speed, tangential_speed):
     """Count the contacts that start in this step.
 
     Args:
       touching: (C, W) bool particle-wall contact now (alive particles only).
       speed: (C, W) approach speed at the contact point [m/s] (> 0 approaching).
+      tangential_speed: (C, W) sliding speed of the contact point along the wall [m/s].
     """
     imp = state.impacts
     C, W = touching.shape
     touching = touching & state.alive[:, None]
     start = touching & ~imp.touching
     v = jnp.maximum(speed, 0)
-    energy = 0.5 * state.mass[:, None] * v * v
-    edges = jnp.asarray(cfg.impact_edges, energy.dtype)
-    nb = imp.histogram.shape[1]
-    b = jnp.searchsorted(edges, energy, side="right").astype(jnp.int32)        # 0 .. NB + 1
-    cell = jnp.where(start, jnp.arange(W, dtype=jnp.int32)[None, :] * nb + b, W * nb).reshape(-1)
-    hist = imp.histogram.reshape(-1).at[cell].add(1, mode="drop").reshape(W, nb)
+    specific = 0.5 * v * v                                                       # [J/kg]
+    energy = state.mass[:, None] * specific
+    energy_t = 0.5 * state.mass[:, None] * tangential_speed * tangential_speed
+    walls = jnp.arange(W, dtype=jnp.int32)[None, :]
+
+    def binned(hist, values, edges):
+        nb = hist.shape[1]
+        b = jnp.searchsorted(jnp.asarray(edges, values.dtype), values, side="right").astype(jnp.int32)  # 0 .. NB + 1
+        cell = jnp.where(start, walls * nb + b, W * nb).reshape(-1)
+        return hist.reshape(-1).at[cell].add(1, mode="drop").reshape(W, nb)
+
     any_start = jnp.any(start, axis=1)
     first = jnp.argmax(start, axis=1).astype(jnp.int32)
     return state.replace(impacts=dataclasses.replace(
-        imp, touching=touching, histogram=hist,
+        imp, touching=touching, histogram=binned(imp.histogram, energy, cfg.impact_edges),
+        histogram_tangential=binned(imp.histogram_tangential, energy_t, cfg.impact_edges),
+        histogram_specific=binned(imp.histogram_specific, specific, cfg.impact_specific_edges),
         n_impacts=imp.n_impacts + jnp.sum(start, axis=0, dtype=jnp.int32),
         energy_sum=imp.energy_sum + jnp.sum(jnp.where(start, energy, 0), axis=0),
         last_wall=jnp.where(any_start, first, imp.last_wall)))

@@ -22,10 +22,13 @@ __all__ = ["wall_stage", "plane_stage", "mesh_stage", "sphere_contact_point"]
 
 
 def approach_speed(normal, point, position, velocity, angular_velocity, wall_velocity):
-    """Speed [m/s] at which the particle's contact point approaches the wall along its
-    normal (``normal`` points from the wall to the particle; > 0: approaching)."""
+    """(..., 2) [m/s]: the speed at which the particle's contact point approaches the wall
+    along its normal (``normal`` points from the wall to the particle; > 0: approaching)
+    and the speed at which it slides along the wall."""
     v_rel = velocity + jnp.cross(angular_velocity, point - position) - wall_velocity
-    return -quat.dot3(v_rel, normal)
+    v_n = quat.dot3(v_rel, normal)
+    v_t = v_rel - v_n[..., None] * normal
+    return jnp.stack([-v_n, jnp.sqrt(quat.dot3(v_t, v_t))], -1)
 
 
 def _plane_entries_response(cfg, params, state, geo, part, plane, flat, vertices, n_vertices):
@@ -89,8 +92,10 @@ def _rim_fallback(cfg, params, state, geo, part, plane, pos, radius, is_sphere, 
 
 
 def _dense(flat, values, C, P, fill):
-    """(C, P) array of per-entry ``values`` at flat entries ``i P + p`` (others ``fill``)."""
-    return jnp.full((C * P,), fill, values.dtype).at[flat].set(values, mode="drop").reshape(C, P)
+    """(C, P, ...) array of per-entry ``values`` (E, ...) at flat entries ``i P + p``
+    (others ``fill``)."""
+    tail = values.shape[1:]
+    return jnp.full((C * P,) + tail, fill, values.dtype).at[flat].set(values, mode="drop").reshape((C, P) + tail)
 
 
 def sphere_contact_point(point, centre, radius, is_sphere, depth, normal, share):
@@ -116,7 +121,7 @@ def bucketed_plane_stage(cfg, params, state, geo, select=None):
     totals = seen = None
     springs = jnp.zeros((C * P, 3), state.dtype)
     touch = jnp.zeros((C, P), bool)
-    speed = jnp.zeros((C, P), state.dtype)
+    speed = jnp.zeros((C, P, 2), state.dtype)
     for b, capacity in enumerate(cfg.wall_capacity):
         flat, count = compact_mask(reach & (bucket == b)[:, None], capacity)
         errors = errors | jnp.where(count > capacity, ErrorCode.WALL_OVERFLOW, 0).astype(jnp.int32)
@@ -142,7 +147,7 @@ def plane_stage(cfg, params, state, geo, wall_list=None, select=None):
     bounding sphere reaches a plane now (``cfg.wall_capacity``), else on all C x P.
 
     Returns ``((force, torque, cf, n_contacts), springs (C, P, 3), errors, contacts,
-    (touching (C, P) bool, approach speed (C, P) [m/s]))``: ``contacts`` the (S, W, ...) wall
+    (touching (C, P) bool, approach and sliding speeds (C, P, 2) [m/s]))``: ``contacts`` the (S, W, ...) wall
     contacts of the particles of ``select`` (:class:`~jaxbreak.step.contacts.ContactSelection`),
     None without it; the last pair feeds the impact statistics (unused, the compiler removes it).
     """
@@ -182,7 +187,7 @@ def mesh_stage(cfg, params, state, geo, mesh_list=None, select=None, seen=None):
     candidate triangles each).  The others cannot touch a patch: no force, springs dropped.
 
     Returns ``((force, torque, cf, n_contacts), springs (C, Q, 3), errors, contacts,
-    (touching (C, Q), approach speed (C, Q) [m/s]))`` (``contacts``: ``seen`` with the
+    (touching (C, Q), approach and sliding speeds (C, Q, 2) [m/s]))`` (``contacts``: ``seen`` with the
     patches' columns P.. filled, see :func:`plane_stage`).
     """
     walls, P = params.walls, cfg.n_planes
@@ -251,6 +256,6 @@ def wall_stage(cfg, params, state, geo, pairs, forces: Forces, select=None):
     state = state.replace(wall_spring=jnp.concatenate(springs, 1))
     if cfg.impact_edges is not None:
         touching = jnp.concatenate([c[0] for c in contacts], 1)
-        speed = jnp.concatenate([c[1] for c in contacts], 1)
-        state = impact_update(cfg, state, touching, speed)
+        speed = jnp.concatenate([c[1] for c in contacts], 1)                 # (C, W, 2) normal, sliding
+        state = impact_update(cfg, state, touching, speed[..., 0], speed[..., 1])
     return forces, state, pairs

@@ -35,11 +35,14 @@ import jax.numpy as jnp
 import numpy as np
 
 __all__ = ["FeedSpec", "OutletSpec", "ImpactSpec", "FeedConfig", "FlowState", "ImpactState", "init_flow",
-           "init_impacts", "DEFAULT_ENERGY_EDGES", "resize_impacts"]
+           "init_impacts", "DEFAULT_ENERGY_EDGES", "DEFAULT_SPECIFIC_EDGES", "resize_impacts"]
 
 #: default impact-energy bin edges [J]: 1e-6 ... 10 J, 4 bins per decade (below the first
 #: and above the last edge are two more bins)
 DEFAULT_ENERGY_EDGES = tuple(float(x) for x in np.logspace(-6, 1, 29))
+#: default specific impact-energy bin edges [J/kg] (E = v²/2, the paper's Eq. 6: 1e-3 ...
+#: 1e3 J/kg, impact speeds 0.045 ... 45 m/s), 4 bins per decade
+DEFAULT_SPECIFIC_EDGES = tuple(float(x) for x in np.logspace(-3, 3, 25))
 
 
 def _box(box, name):
@@ -157,15 +160,18 @@ class OutletSpec:
 
 @dataclasses.dataclass(frozen=True)
 class ImpactSpec:
-    """Wall-impact statistics: the energy bin edges [J] (increasing, > 0)."""
+    """Wall-impact statistics: the energy bin edges [J] (normal and tangential impact
+    energies) and the specific-energy bin edges [J/kg] (normal: v_n²/2), each increasing, > 0."""
 
     energy_edges: tuple = DEFAULT_ENERGY_EDGES
+    specific_edges: tuple = DEFAULT_SPECIFIC_EDGES
 
     def __post_init__(self):
-        e = np.asarray(self.energy_edges, np.float64).reshape(-1)
-        if len(e) < 2 or not np.all(np.isfinite(e)) or not np.all(np.diff(e) > 0):
-            raise ValueError(f"energy_edges must be at least two increasing finite values [J], got {e.tolist()}")
-        object.__setattr__(self, "energy_edges", tuple(map(float, e)))
+        for name, unit in (("energy_edges", "J"), ("specific_edges", "J/kg")):
+            e = np.asarray(getattr(self, name), np.float64).reshape(-1)
+            if len(e) < 2 or not np.all(np.isfinite(e)) or not np.all(np.diff(e) > 0):
+                raise ValueError(f"{name} must be at least two increasing finite values [{unit}], got {e.tolist()}")
+            object.__setattr__(self, name, tuple(map(float, e)))
 
 
 @jax.tree_util.register_dataclass
@@ -195,8 +201,11 @@ class ImpactState:
     Attributes:
       touching: (C, W) bool contact in the last step (per slot).
       last_wall: (C,) int32 the wall of the particle's last impact (-1: none yet).
-      n_impacts: (W,) int32;  histogram: (W, NB + 2) int32 impacts per energy bin.
-      energy_sum: (W,) [J] summed impact energies.
+      n_impacts: (W,) int32;  histogram: (W, NB + 2) int32 impacts per bin of the normal
+        impact energy ½ m v_n²;  histogram_tangential: (W, NB + 2) the same for the
+        tangential impact energy ½ m v_t² (same edges);  histogram_specific: (W, NS + 2) per
+        bin of the normal specific energy v_n²/2 [J/kg] (the specific edges).
+      energy_sum: (W,) [J] summed normal impact energies.
       breakage: (W + 1,) int32 breakage events by the wall of the particle's last impact
         (index W: no wall impact yet).
     """
@@ -207,6 +216,8 @@ class ImpactState:
     histogram: jax.Array
     energy_sum: jax.Array
     breakage: jax.Array
+    histogram_tangential: jax.Array
+    histogram_specific: jax.Array
 
 
 #: per-slot fields of ImpactState and what a dead slot holds
@@ -219,11 +230,16 @@ def init_flow(n_feed_classes: int, n_shapes: int) -> FlowState:
                      out_count=jnp.zeros(int(n_shapes), jnp.int32))
 
 
-def init_impacts(capacity: int, n_walls: int, n_bins: int, dtype) -> ImpactState:
+def init_impacts(capacity: int, n_walls: int, n_bins: int, dtype, n_specific_bins: int | None = None) -> ImpactState:
+    """Zeroed statistics: ``n_bins`` energy bins, ``n_specific_bins`` specific-energy bins
+    (None: :data:`DEFAULT_SPECIFIC_EDGES`'s)."""
     W = int(n_walls)
+    ns = len(DEFAULT_SPECIFIC_EDGES) - 1 if n_specific_bins is None else int(n_specific_bins)
     return ImpactState(touching=jnp.zeros((capacity, W), bool), last_wall=jnp.full(capacity, -1, jnp.int32),
                        n_impacts=jnp.zeros(W, jnp.int32), histogram=jnp.zeros((W, int(n_bins) + 2), jnp.int32),
-                       energy_sum=jnp.zeros(W, dtype), breakage=jnp.zeros(W + 1, jnp.int32))
+                       energy_sum=jnp.zeros(W, dtype), breakage=jnp.zeros(W + 1, jnp.int32),
+                       histogram_tangential=jnp.zeros((W, int(n_bins) + 2), jnp.int32),
+                       histogram_specific=jnp.zeros((W, ns + 2), jnp.int32))
 
 
 def resize_impacts(impacts: ImpactState, capacity: int, batch: int) -> ImpactState:

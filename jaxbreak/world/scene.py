@@ -73,6 +73,7 @@ class StepConfig:
     feed: object | None = None          # jaxbreak.world.flow.FeedConfig
     outlet: tuple | None = None         # ((3,), (3,)) outlet box [m]
     impact_edges: tuple | None = None   # impact-energy bin edges [J] (wall-impact statistics)
+    impact_specific_edges: tuple | None = None   # specific impact-energy bin edges [J/kg]
     rim_capacity: int | None = None     # polyhedron-rectangle entries given the exact rim contact per
     #                                     step (None: no polyhedra or no free rim to find; the
     #                                     runner grows it on RIM_OVERFLOW)
@@ -246,6 +247,7 @@ class Scene:
             feed=self._feed_config if e.feed else None,
             outlet=self.outlet.box if e.outlet else None,
             impact_edges=self._impact_spec().energy_edges if e.impacts else None,
+            impact_specific_edges=self._impact_spec().specific_edges if e.impacts else None,
             rim_capacity=RIM_CAPACITY if (e.walls and any(not s.is_sphere for s in shapes)
                                           and self._has_free_rims()) else None,
             mesh_sat_capacity=MESH_SAT_CAPACITY if (e.walls and any(not s.is_sphere for s in shapes)
@@ -329,6 +331,7 @@ class Scene:
             n_feed = len(self.feed.shape_ids) if e.feed else 0
             state = state.replace(flow=init_flow(n_feed, len(self.all_shapes)))
         if e.impacts and state.impacts is None:
-            state = state.replace(impacts=init_impacts(state.capacity, len(self.walls),
-                                                       len(self._impact_spec().energy_edges) - 1, state.dtype))
+            spec = self._impact_spec()
+            state = state.replace(impacts=init_impacts(state.capacity, len(self.walls), len(spec.energy_edges) - 1,
+                                                       state.dtype, len(spec.specific_edges) - 1))
         return state

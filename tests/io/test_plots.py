@@ -6,7 +6,8 @@ import os
 import numpy as np
 
 from jaxbreak.io.geometry import SceneGeometry, ShapeGeometry, WallGeometry
-from jaxbreak.io.plots import snapshot3d_png, snapshot3d_polygons
+from jaxbreak.io.plots import (impact_spectra_png, snapshot3d_png, snapshot3d_polygons, wall_map_png,
+                               wall_values_by_triangle)
 from jaxbreak.world.shapes import uv_sphere
 
 
@@ -76,3 +77,37 @@ def test_shapes_without_a_class_are_coloured_by_shape(tmp_path):
     assert set(d["group"][d["owner"] == 0]) == {1} and set(d["group"][d["owner"] == 1]) == {0}
     snapshot3d_png(str(tmp_path / "s.png"), geo, [[0, 0, 0.1]], [[1, 0, 0, 0]], [0], [False])   # nothing alive
     assert (tmp_path / "s.png").stat().st_size > 0
+
+
+def test_walls_coloured_by_their_impacts_follow_the_wall_tables_order(tmp_path):
+    """The impact statistics' wall axis is planes first, then mesh patches; the drawn walls
+    are in the scene's order.  A mesh patch listed between two planes gets its own value:
+    each drawn triangle carries the value of the wall it belongs to."""
+    from jaxbreak.io.geometry import wall_surfaces
+
+    g = _geometry()
+    tri = np.array([[[0, 0, -0.2], [0.1, 0, -0.2], [0, 0.1, -0.2]]], float)
+    patch = WallGeometry("patch", "mesh", 1, np.zeros(3), np.array([0, 0, 1.0]), np.array([1.0, 0, 0]),
+                         np.array([0, 1.0, 0]), np.array([np.inf, np.inf]), np.zeros(3), tri)
+    g = SceneGeometry(shapes=g.shapes, walls=(g.walls[1], patch, g.walls[0]), class_names=g.class_names)
+    values = np.array([10.0, 20.0, 30.0])            # table order: belt, plate (planes), patch
+    box = np.array([[-1.0, -1, -1], [1, 1, 1]])
+    _, t, owner = wall_surfaces(g.walls, box)
+    v = wall_values_by_triangle(g, values, owner)
+    expected = {0: 10.0, 1: 30.0, 2: 20.0}           # scene index -> its table value
+    np.testing.assert_array_equal(v, [expected[int(k)] for k in owner])
+    assert set(owner.tolist()) == {0, 1, 2}
+    path = wall_map_png(str(tmp_path / "walls.png"), g, {"impacts": values, "breakage events": 0 * values},
+                        box=box)
+    assert open(path, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+def test_impact_spectra_are_drawn_from_the_summary(tmp_path):
+    edges = list(np.logspace(-3, 0, 4))
+    h = {"edges_J": edges, "counts": [1, 4, 2], "below_first_edge": 1, "above_last_edge": 0}
+    hs = {"edges_J_per_kg": edges, "counts": [0, 3, 3], "below_first_edge": 2, "above_last_edge": 0}
+    summary = {"baffle": {"n_impacts": 8, "n_breakage_events": 1, "normal_energy_J_histogram": h,
+                          "tangential_energy_J_histogram": h, "normal_specific_energy_J_per_kg_histogram": hs},
+               "none": {"n_breakage_events": 0}}
+    path = impact_spectra_png(str(tmp_path / "s.png"), summary, title="t")
+    assert open(path, "rb").read(8) == b"\x89PNG\r\n\x1a\n" and os.path.getsize(path) > 10000

@@ -119,4 +119,13 @@ def test_chute_command_json_summary(tmp_path):
     assert {"n_impacts", "normal_energy_J_histogram", "n_breakage_events"} <= set(wall)
     hist = wall["normal_energy_J_histogram"]
     assert len(hist["edges_J"]) == len(hist["counts"]) + 1
+    for key, edges in (("tangential_energy_J_histogram", "edges_J"),
+                       ("normal_specific_energy_J_per_kg_histogram", "edges_J_per_kg")):
+        h = wall[key]
+        assert len(h[edges]) == len(h["counts"]) + 1
+        # every impact is in each histogram once
+        assert sum(h["counts"]) + h["below_first_edge"] + h["above_last_edge"] == wall["n_impacts"]
     assert (tmp_path / "run.h5").is_file() and (tmp_path / "run.png").is_file()
+    for name in ("run_impacts.png", "run_walls.png"):       # the impact spectra, the walls by impacts
+        assert (tmp_path / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert out["impacts_png"].endswith("run_impacts.png") and out["walls_png"].endswith("run_walls.png")
