@@ -1,11 +1,14 @@
 """The transfer chute with breakage at 10 kg/s: wall time to simulate DURATION seconds
 (default 1 s), the particle count over time and the outlet PSD (issue 13).
 
-    JAX_PLATFORMS=cpu python benchmarks/bench_chute_flow.py [DURATION] [--no-breakage]
+    JAX_PLATFORMS=cpu python benchmarks/bench_chute_flow.py [DURATION] [--no-breakage] [--checkpoint FILE]
 
 Prints one JSON object: timings (patterns, compile, run), steps per second, particles in
 the domain over time (every chunk), mass fed / out / in the domain and the PSDs.  Long:
-run it by hand, not in the test suite.
+run it by hand, not in the test suite.  ``--checkpoint FILE``: the run's carry is written
+to FILE every 5 minutes and, where FILE exists, the run resumes from it (the same options:
+a 1 s run with breakage takes hours on 2 cores, over several sittings); the timings then
+count this sitting only.
 """
 from __future__ import annotations
 
@@ -24,9 +27,11 @@ from jaxbreak.scenes.chute import ChuteOptions, run_chute  # noqa: E402
 def main(argv):
     duration = float(argv[0]) if argv and not argv[0].startswith("-") else 1.0
     breakage = "--no-breakage" not in argv
+    checkpoint = argv[argv.index("--checkpoint") + 1] if "--checkpoint" in argv else None
     t0 = time.perf_counter()
     out = run_chute(ChuteOptions(mass_flow=10.0, duration=duration, breakage=breakage, chunk_steps=5000),
-                    progress=False)
+                    progress=False, checkpoint=checkpoint, checkpoint_every=300.0,
+                    restart=checkpoint if checkpoint and os.path.isfile(checkpoint) else None)
     wall = time.perf_counter() - t0
     res = out.pop("_result")
     rec = res.records

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 
 __all__ = ["impact_update", "attribute_breakage"]
@@ -34,10 +35,6 @@ def impact_update(cfg, state, touching, speed, tangential_speed):
     C, W = touching.shape
     touching = touching & state.alive[:, None]
     start = touching & ~imp.touching
-    v = jnp.maximum(speed, 0)
-    specific = 0.5 * v * v                                                       # [J/kg]
-    energy = state.mass[:, None] * specific
-    energy_t = 0.5 * state.mass[:, None] * tangential_speed * tangential_speed
     walls = jnp.arange(W, dtype=jnp.int32)[None, :]
 
     def binned(hist, values, edges):
@@ -46,15 +43,25 @@ def impact_update(cfg, state, touching, speed, tangential_speed):
         cell = jnp.where(start, walls * nb + b, W * nb).reshape(-1)
         return hist.reshape(-1).at[cell].add(1, mode="drop").reshape(W, nb)
 
-    any_start = jnp.any(start, axis=1)
-    first = jnp.argmax(start, axis=1).astype(jnp.int32)
-    return state.replace(impacts=dataclasses.replace(
-        imp, touching=touching, histogram=binned(imp.histogram, energy, cfg.impact_edges),
-        histogram_tangential=binned(imp.histogram_tangential, energy_t, cfg.impact_edges),
-        histogram_specific=binned(imp.histogram_specific, specific, cfg.impact_specific_edges),
-        n_impacts=imp.n_impacts + jnp.sum(start, axis=0, dtype=jnp.int32),
-        energy_sum=imp.energy_sum + jnp.sum(jnp.where(start, energy, 0), axis=0),
-        last_wall=jnp.where(any_start, first, imp.last_wall)))
+    def counted(imp):
+        v = jnp.maximum(speed, 0)
+        specific = 0.5 * v * v                                                   # [J/kg]
+        energy = state.mass[:, None] * specific
+        energy_t = 0.5 * state.mass[:, None] * tangential_speed * tangential_speed
+        any_start = jnp.any(start, axis=1)
+        first = jnp.argmax(start, axis=1).astype(jnp.int32)
+        return dataclasses.replace(
+            imp, histogram=binned(imp.histogram, energy, cfg.impact_edges),
+            histogram_tangential=binned(imp.histogram_tangential, energy_t, cfg.impact_edges),
+            histogram_specific=binned(imp.histogram_specific, specific, cfg.impact_specific_edges),
+            n_impacts=imp.n_impacts + jnp.sum(start, axis=0, dtype=jnp.int32),
+            energy_sum=imp.energy_sum + jnp.sum(jnp.where(start, energy, 0), axis=0),
+            last_wall=jnp.where(any_start, first, imp.last_wall))
+
+    # impacts start in few steps (440 in the 120 000 of the default chute): the binning
+    # only in those (the same counts either way; vmapped replicates run both branches)
+    imp = jax.lax.cond(jnp.any(start), counted, lambda imp: imp, imp)
+    return state.replace(impacts=dataclasses.replace(imp, touching=touching))
 
 
 def attribute_breakage(before, after):
