@@ -46,7 +46,7 @@ def _triangle_distances(tri, position):
 
 
 def mesh_contacts(walls, position, radius, is_sphere, rotation=None, shape_id=None, features=None,
-                  max_triangles: int = MAX_TRIANGLES_PER_PARTICLE, sat_capacity: int | None = None):
+                  max_triangles: int = MAX_TRIANGLES_PER_PARTICLE, sat_capacity: int | None = None, valid=None):
     """Contacts of C particles with the Q mesh patches.
 
     Polyhedra on a planar patch take the plane contact of their vertices over the patch
@@ -54,7 +54,9 @@ def mesh_contacts(walls, position, radius, is_sphere, rotation=None, shape_id=No
     penetrating vertex is over, and whose plane the particle crosses (edge-on contacts at
     the patch boundary), need the exact SAT contact: with ``sat_capacity`` those (particle,
     triangle) pairs are compacted into a list of that length (more: ``sat_overflow``, the
-    runner grows it), else every candidate is evaluated.
+    runner grows it), else every candidate is evaluated.  ``valid`` (C,) bool: the rows that
+    are live particles (None: all); the others (dead slots, a list's padding rows) take no
+    place in that list.  A polyhedron wholly on one side of a patch's plane gets no SAT.
 
     Returns depth (C, Q), normal (C, Q, 3) (from the wall into the particle), point
     (C, Q, 3), an overflow flag (more candidate triangles than ``max_triangles``) and
@@ -80,6 +82,8 @@ def mesh_contacts(walls, position, radius, is_sphere, rotation=None, shape_id=No
         use, plane_depth, plane_point, crosses = _planar_patch_rule(walls, world["vertices"], tris, owner, chosen)
         at_owner = lambda x: jnp.take_along_axis(x, owner, axis=1)                   # (C, Q) -> (C, k)
         need = chosen & ~is_sphere[:, None] & ~at_owner(use) & at_owner(crosses)
+        if valid is not None:
+            need = need & valid[:, None]
         sat = lambda f, t: nph.polyhedron_triangle(f, t, contact_point="intersection")
         if sat_capacity is None:   # every candidate (the reference the list is tested against)
             d_p, n_p, p_p = jax.vmap(lambda f, ts: jax.vmap(lambda t: sat(f, t))(ts))(world, tris)

@@ -16,7 +16,8 @@ the neighbour has the face contact.  A rim edge cutting into a polyhedron's face
 vertex over the plate (a particle tipping over the end of a belt) is found by
 :func:`rim_candidates` and evaluated exactly by :func:`rim_contacts` (the separating-axis
 test against the rectangle's two triangles, as the mesh patches' fallback), on a short
-compacted list in the wall stage.
+compacted list in the wall stage.  Not covered: strips (a rectangle with an infinite
+extent), and a particle whose centroid has sunk below the plate's plane (one-sided plates).
 """
 from __future__ import annotations
 

@@ -435,9 +435,6 @@ def run_chute(opts: ChuteOptions, *, output: str | None = None, png: str | None 
                "n_walls": len(scene.walls), "patterns_s": patterns_s, "compile_s": res.timings["compile_s"],
                "run_s": res.timings["run_s"], "host_s": res.timings["host_s"],
                "compiles": res.timings["compiles"]}
-    if output is not None:
-        from jaxbreak.io.results import write_result
-        write_result(output, res, summary=summary, scene=scene)
     if png is not None:   # 3-D: particles as their polyhedra by size class, with the plate and walls
         from jaxbreak.io.geometry import scene_geometry
         from jaxbreak.io.plots import impact_spectra_png, wall_map_png
@@ -456,6 +453,9 @@ def run_chute(opts: ChuteOptions, *, output: str | None = None, png: str | None 
             {"impacts per wall": np.asarray(final.impacts.n_impacts)[:W],
              "breakage events per wall (last impact)": np.asarray(final.impacts.breakage)[:W]},
             title=f"chute t = {float(final.time):.2f} s", time=float(final.time))
+    if output is not None:   # after the pictures: the summary names them
+        from jaxbreak.io.results import write_result
+        write_result(output, res, summary=summary, scene=scene)
     if vtk is not None:
         from jaxbreak.io.geometry import scene_geometry
         from jaxbreak.io.vtk import write_vtk_runs

@@ -28,7 +28,9 @@ def approach_speed(normal, point, position, velocity, angular_velocity, wall_vel
     v_rel = velocity + jnp.cross(angular_velocity, point - position) - wall_velocity
     v_n = quat.dot3(v_rel, normal)
     v_t = v_rel - v_n[..., None] * normal
-    return jnp.stack([-v_n, jnp.sqrt(quat.dot3(v_t, v_t))], -1)
+    s = quat.dot3(v_t, v_t)
+    sliding = jnp.where(s > 0, jnp.sqrt(jnp.where(s > 0, s, 1)), 0)        # no infinite slope at 0
+    return jnp.stack([-v_n, sliding], -1)
 
 
 def _plane_entries_response(cfg, params, state, geo, part, plane, flat, vertices, n_vertices):
@@ -195,7 +197,7 @@ def mesh_stage(cfg, params, state, geo, mesh_list=None, select=None, seen=None):
     if mesh_list is None:
         part = None
         take = lambda x: x
-    else:   # the listed particles' rows (a row of zeros for the padding, masked as dead)
+    else:   # the listed particles' rows (the padding, C, gathers slot 0's row: masked below)
         part = mesh_list
         take = lambda x: None if x is None else pad_row(x)[part]
     pos, radius, is_sphere, alive = take(state.position), take(geo.radius), take(geo.is_sphere), take(state.alive)
@@ -203,7 +205,8 @@ def mesh_stage(cfg, params, state, geo, mesh_list=None, select=None, seen=None):
         state.mass)
     depth, normal, point, mesh_overflow, sat_overflow = mesh_contacts(
         walls, pos, radius, is_sphere, take(geo.rotation), take(state.shape_id),
-        params.shapes.features if cfg.has_polyhedra else None, sat_capacity=cfg.mesh_sat_capacity)
+        params.shapes.features if cfg.has_polyhedra else None, sat_capacity=cfg.mesh_sat_capacity,
+        valid=alive if part is None else alive & (part < C))
     errors = state.errors | jnp.where(mesh_overflow, ErrorCode.MESH_OVERFLOW, 0).astype(jnp.int32)
     errors = errors | jnp.where(sat_overflow, ErrorCode.MESH_SAT_OVERFLOW, 0).astype(jnp.int32)
     share = params.pairs.overlap_share[walls.patch_material[None, :], material[:, None]]

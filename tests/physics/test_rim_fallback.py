@@ -141,7 +141,18 @@ def test_rectangle_with_the_rim_fallback_equals_the_mesh_patch_of_its_triangles(
     np.testing.assert_array_equal(np.asarray(d_l)[:, 0] > 0, d_mesh > 0)
     np.testing.assert_allclose(np.asarray(d_l)[:, 0][touching], d_mesh[touching], rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(np.asarray(p_l)[:, 0][touching], p_mesh[touching], atol=1e-12)
+    np.testing.assert_allclose(np.asarray(n_l)[:, 0][touching], n_mesh[touching], atol=1e-12)
     assert bool(mesh_contacts(*args, sat_capacity=int(fallback.sum()) // 2)[4])      # fewer than the fallbacks
+    # rows that are not live particles (a list's padding repeats slot 0) take no place in it
+    f = int(np.flatnonzero(fallback)[0])
+    rows = [np.repeat(np.asarray(a)[f:f + 1], 6, axis=0) for a in args[1:6]]
+    dup = (table, *map(jnp.asarray, rows), args[6])
+    need_one = int(mesh_contacts(*dup[:1], *(x[:1] for x in dup[1:6]), dup[6], sat_capacity=2)[4])
+    assert not need_one                                                       # one row fits
+    assert bool(mesh_contacts(*dup, sat_capacity=2)[4])                       # six copies do not
+    valid = jnp.asarray([True] + [False] * 5)
+    d_v = mesh_contacts(*dup, sat_capacity=2, valid=valid)
+    assert not bool(d_v[4]) and float(np.asarray(d_v[0])[0, 0]) == pytest.approx(float(d_mesh[f]), rel=1e-12)
 
 
 def _tipping_scene(walls):
