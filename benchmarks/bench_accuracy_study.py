@@ -43,7 +43,27 @@ ROWS = [
     ("res 6", "balanced, UV sphere 6", {"accuracy": "balanced", "resolution": 6}),
     ("delay 25", "balanced, delay 25 steps", {"accuracy": "balanced", "delay": 25}),
     ("delay 150", "balanced, delay 150 steps", {"accuracy": "balanced", "delay": 150}),
+    ("Hertz-Mindlin", "balanced, Hertz law with its own a at v", {"accuracy": "balanced", "contact": "hertz"}),
+    # a user who switches the law and keeps the Hooke force law (not recalibrated, Eq. 2)
+    ("Hertz, Hooke's a", "balanced, Hertz law, Hooke's A, b", {"accuracy": "balanced", "contact": "hertz",
+                                                               "model": "hooke-force-law"}),
 ]
+
+
+def _hooke_model_file():
+    """The embedded model with the Hooke force law of impact25 (what a Hooke run uses) as a
+    model file, for the row that runs the Hertz law without recalibrating a."""
+    import dataclasses
+    import tempfile
+
+    from jaxbreak.breakage.model import default_model, save_model
+    from jaxbreak.scenes.impact25 import ImpactOptions, scene_force_law
+    from jaxbreak.world import materials as mat
+
+    A, b = scene_force_law(ImpactOptions().stiffness, mat.SHATTER_INTERACTIONS[("sinter", "steel")].restitution)
+    path = os.path.join(tempfile.mkdtemp(prefix="jaxbreak_study_"), "hooke_force_law.json")
+    save_model(dataclasses.replace(default_model(), force_law_A=A, force_law_b=b), path)
+    return path
 
 
 def run_rows(replicates, velocity, rows):
@@ -51,12 +71,14 @@ def run_rows(replicates, velocity, rows):
 
     out = []
     for label, what, kw in rows:
+        if kw.get("model") == "hooke-force-law":
+            kw = dict(kw, model=_hooke_model_file())
         opts = ImpactOptions(velocity=velocity, replicates=replicates, **kw)
         res = run_impact(opts)
         classes = list(res["psd_per_replicate"])
         psd = np.array([res["psd_per_replicate"][c] for c in classes]).T          # (R, J)
         out.append({"label": label, "changes": what, "options": {k: getattr(opts, k) for k in
-                                                                  ("dt_scale", "resolution", "dtype", "delay")},
+                                                                  ("dt_scale", "resolution", "dtype", "delay", "contact")},
                     "dt_s": res["dt_s"], "steps": res["steps"], "run_s": res["run_s"], "compile_s": res["compile_s"],
                     "classes": classes, "psd": psd.tolist(),
                     "mass_relative_change_max": res["mass_relative_change_max"]})
@@ -207,6 +229,17 @@ def _reading(rows):
                  f"setting's mean PSD with {len(ref['psd'])} replicates is {ref['unpaired_se_of_psd']:.3f} (largest "
                  f"class): statistics dominate every systematic error here"
                  + (f" except that of {', '.join(beaten)}." if beaten else "."))
+    if "Hertz-Mindlin" in by:
+        h = by["Hertz-Mindlin"]
+        text = (f"Hertz-Mindlin with its own force law (b = 2/3, A at the study's velocity, "
+                f"`impact25.hertz_scene_force_law`): {h['relative_cost']:.2f} of the reference's time (dt "
+                f"{h['dt_s']:.2e} s), PSD error {h['psd_error']:.4f} (95 % upper {h['psd_error_upper95']:.4f}"
+                f"{', systematic' if h['systematic'] else ''})")
+        if "Hertz, Hooke's a" in by:
+            w = by["Hertz, Hooke's a"]
+            text += (f"; the same law with the Hooke run's a (not recalibrated): PSD error {w['psd_error']:.4f}, "
+                     f"fines {w['fines_diff']:+.4f}: the force law must be fitted to the contact law in use")
+        parts.append(text + ".")
     return "\n".join(parts)
 
 

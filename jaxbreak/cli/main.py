@@ -178,6 +178,8 @@ def _add_impact25(sub):
     p.add_argument("--delay", type=_positive_int, default=None,
                    help="breakage delay [steps] (default: 75 at the preset's step, the same time at a finer one)")
     p.add_argument("--stiffness", type=float, default=_default(O, "stiffness"), help="Hooke normal stiffness [N/m]")
+    p.add_argument("--contact", choices=["hooke", "hertz"], default=_default(O, "contact"),
+                   help="contact law (hertz: sinter's and steel's moduli, the force law a = A m^(2/3) at --velocity)")
     p.add_argument("--dt", type=float, default=_default(O, "dt"),
                    help="time step [s] (default: the largest the time-step check allows, at most 5e-6)")
     p.add_argument("--dtype", choices=["float32", "float64"], default=None, help=_DTYPE_HELP + _PRESET)
@@ -227,7 +229,7 @@ def _run_impact25(args):
     out = run_impact(ImpactOptions(
         accuracy=args.accuracy, velocity=args.velocity, replicates=args.replicates, model=args.model, n_particles=args.particles,
         resolution=args.resolution, levels=args.levels, delay=args.delay, stiffness=args.stiffness, dt=args.dt,
-        dtype=args.dtype, seed=args.seed, explosion_offset=args.offset, capacity=args.capacity,
+        contact=args.contact, dtype=args.dtype, seed=args.seed, explosion_offset=args.offset, capacity=args.capacity,
         frame_every=args.frame_every, devices=args.devices), vtk=args.vtk)
     from jaxbreak.cli.output import write_psd_outputs
 

@@ -34,7 +34,7 @@ import numpy as np
 
 __all__ = ["ContactLaw", "LawSpec", "PairLimits", "register_law", "get_law", "law_names",
            "damping_ratio_from_restitution", "hooke_peak_force_factor", "hooke_no_tension_damping_ratio",
-           "hertz_damping_coefficient", "critical_time_step"]
+           "hertz_damping_coefficient", "hertz_peak_force_factor", "critical_time_step"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -206,6 +206,52 @@ def hertz_damping_coefficient(e: float) -> float:
     scale = 2.0 * math.sqrt(5.0 / 6.0) * math.sqrt(1.5)
     alpha = brentq(lambda a: _restitution_ode("hertz", a) - e, 1e-9, 20.0, xtol=1e-13)
     return float(alpha / scale)
+
+
+@functools.lru_cache(maxsize=256)
+def hertz_peak_force_factor(e: float) -> float:
+    """g_H(e) with F_peak = g_H x Johnson's elastic Hertz peak 1.2827 m*^{3/5} v^{6/5} R*^{1/5}
+    E*^{2/5}: the peak of the spring + Tsuji dashpot force of the ``"hertz"`` law relative to
+    the undamped one (1 at e = 1; velocity-independent, the Tsuji damping being scale-free).
+
+    Solved on the dimensionless collision x'' = −x^{3/2} − α x^{1/4} x' (x(0) = 0, x'(0) = 1,
+    α from :func:`hertz_damping_coefficient`), whose elastic peak is (5/4)^{3/5}: the force
+    X^{3/2} + α X^{1/4} X' sampled densely over the contact, its maximum refined by a bounded
+    scalar search.  Checked against simulated drops in tests/scenes/test_drop.py.
+    """
+    from scipy.integrate import solve_ivp
+    from scipy.optimize import minimize_scalar
+
+    e = float(e)
+    if not 0.0 < e <= 1.0:
+        raise ValueError(f"restitution must be in (0, 1], got {e!r}")
+    if e >= 1.0:
+        return 1.0
+    alpha = hertz_damping_coefficient(e) * 2.0 * math.sqrt(5.0 / 6.0) * math.sqrt(1.5)
+
+    def rhs(_, y):
+        x = max(y[0], 0.0)
+        return [y[1], min(-x**1.5 - alpha * x**0.25 * y[1], 0.0)]
+
+    def back(_, y):
+        return y[0]
+
+    back.terminal, back.direction = True, -1
+    sol = solve_ivp(rhs, (0.0, 50.0), [0.0, 1.0], events=back, rtol=1e-11, atol=1e-13,
+                    first_step=1e-6, max_step=0.01, dense_output=True)
+
+    def force(t):
+        x, v = sol.sol(t)
+        x = max(x, 0.0)
+        return x**1.5 + alpha * x**0.25 * v
+
+    t_end = float(sol.t_events[0][0])
+    t = np.linspace(0.0, t_end, 4001)
+    i = int(np.argmax([force(ti) for ti in t]))
+    lo, hi = t[max(i - 1, 0)], t[min(i + 1, len(t) - 1)]
+    best = minimize_scalar(lambda ti: -force(ti), bounds=(lo, hi), method="bounded",
+                           options={"xatol": 1e-12})
+    return float(max(-best.fun, force(t[i])) / 1.25**0.6)
 
 
 # ------------------------------------------------------------------------------ the built-in laws

@@ -26,7 +26,7 @@ from jaxbreak.scenes.accuracy import preset_summary
 from jaxbreak.world.state import capacity_bucket, random_orientations
 from jaxbreak.world.walls import plane
 
-__all__ = ["ImpactOptions", "grid_xy", "impact_scene", "run_impact", "scene_force_law"]
+__all__ = ["ImpactOptions", "grid_xy", "hertz_scene_force_law", "impact_scene", "run_impact", "scene_force_law"]
 
 DEFAULT_CLASSES = ("25-40", "16-25", "10-16", "6-10", "0-6")
 
@@ -44,7 +44,8 @@ class ImpactOptions:
     resolution: int | None = None       # None: the accuracy preset's (balanced: 18)
     levels: int = 1
     delay: int | None = None            # breakage delay [steps]; None: 75 / dt_scale (the preset's)
-    stiffness: float = 1e6
+    stiffness: float = 1e6               # Hooke k_n [N/m] (contact="hooke")
+    contact: str = "hooke"               # "hooke" | "hertz" (Hertz-Mindlin: sinter's and steel's moduli)
     dt: float | None = None
     dt_scale: float | None = None       # dt = dt_scale x the automatic step; None: the preset's (balanced: 1)
     accuracy: str = "balanced"          # draft | balanced | fine (jaxbreak.scenes.accuracy)
@@ -66,6 +67,8 @@ class ImpactOptions:
         accuracy.apply(self, "impact25")
         check_devices(self.devices)
         _check_frame_every(self.frame_every)
+        if self.contact not in ("hooke", "hertz"):
+            raise ValueError(f"contact must be 'hooke' or 'hertz', got {self.contact!r}")
         for name in ("velocity", "diameter", "density", "stiffness"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -87,19 +90,32 @@ def scene_force_law(stiffness: float, restitution: float) -> tuple[float, float]
     return math.sqrt(stiffness) * laws.hooke_peak_force_factor(zeta), 0.5
 
 
+def hertz_scene_force_law(*, restitution: float, velocity: float, density: float, radius_ratio: float = 1.0,
+                          particle=mat.SINTER, wall=mat.STEEL) -> tuple[float, float]:
+    """(A, b) of maxCF = A m^b v (Eq. 2) for the ``"hertz"`` law at impact velocity ``velocity``
+    [m/s]: the damped Hertz peak g_H(e) 1.2827 m^{3/5} v^{6/5} R^{1/5} E*^{2/5}
+    (:func:`~jaxbreak.physics.laws.hertz_peak_force_factor`) with the contact radius R =
+    ``radius_ratio`` x the volume-equivalent radius (3m / 4πρ)^{1/3} (the engine's R* of a
+    polyhedron is its bounding radius) gives a = F/v ∝ m^{2/3} v^{1/5}, so b = 2/3 and A holds
+    at this velocity only: a Hertz contact is not linear in v, Eq. 2's a·v is a Hooke law."""
+    e_star = mat.effective_youngs_modulus(particle, wall)
+    c = laws.hertz_peak_force_factor(restitution) * 1.2827
+    A = c * e_star**0.4 * velocity**0.2 * (radius_ratio * (3.0 / (4.0 * math.pi * density)) ** (1.0 / 3.0)) ** 0.2
+    return A, 2.0 / 3.0
+
+
 def sinter_breakage(*, diameter, density, resolution, size_classes, levels, pattern_seed, explosion_offset,
-                    stiffness, model_path, delay, velocity_factor=None, surface_energy=None, library=None):
+                    stiffness, model_path, delay, velocity_factor=None, surface_energy=None, library=None,
+                    contact="hooke", velocity=None):
     """(library, model, BreakageSetup, force-law source, pattern-cache status) of a sinter
     particle (the status: "hit", "miss", "disabled", ... or "given" for a passed library).
 
     Without a model file the embedded illustrative model is used with the force law of the
-    scene's Hooke stiffness (b = 1/2, A = √k g(ζ), sinter-steel restitution)."""
+    scene's contact: Hooke stiffness (b = 1/2, A = √k g(ζ), sinter-steel restitution), or
+    ``contact="hertz"``: :func:`hertz_scene_force_law` at ``velocity`` (b = 2/3)."""
     inter = mat.SHATTER_INTERACTIONS[("sinter", "steel")]
-    if model_path is None:
-        A, b = scene_force_law(stiffness, inter.restitution)
-        model = dataclasses.replace(default_model(), force_law_A=A, force_law_b=b)
-        source = "analytic Hooke peak force for the scene's stiffness and sinter-steel restitution"
-    else:   # the model file first: a bad one fails before the library is built
+    model = source = None
+    if model_path is not None:   # the model file first: a bad one fails before the library is built
         model = load_model(model_path)
         source = f"model file {model_path}"
     cache_status = "given"
@@ -108,6 +124,18 @@ def sinter_breakage(*, diameter, density, resolution, size_classes, levels, patt
         library, info = cached_library(parent, density=density, size_classes=list(size_classes),
                                        levels=levels, seed=pattern_seed, explosion_offset=explosion_offset)
         cache_status = info.status
+    if model is None and contact == "hertz":
+        parent = library.templates[0]
+        ratio = parent.radius / (3.0 * parent.volume / (4.0 * math.pi)) ** (1.0 / 3.0)
+        A, b = hertz_scene_force_law(restitution=inter.restitution, velocity=velocity, density=density,
+                                     radius_ratio=ratio)
+        model = dataclasses.replace(default_model(), force_law_A=A, force_law_b=b)
+        source = (f"analytic damped Hertz peak force at {velocity:g} m/s (sinter-steel moduli and restitution, "
+                  f"the parent's bounding radius): b = 2/3, valid at this velocity only")
+    elif model is None:
+        A, b = scene_force_law(stiffness, inter.restitution)
+        model = dataclasses.replace(default_model(), force_law_A=A, force_law_b=b)
+        source = "analytic Hooke peak force for the scene's stiffness and sinter-steel restitution"
     setup = BreakageSetup(library, model, delay=delay, velocity_factor=velocity_factor, surface_energy=surface_energy)
     return library, model, setup, source, cache_status
 
@@ -142,13 +170,13 @@ def impact_scene(opts: ImpactOptions, *, library=None, walls=None, particle_cont
         diameter=opts.diameter, density=opts.density, resolution=opts.resolution, size_classes=opts.size_classes,
         levels=opts.levels, pattern_seed=opts.pattern_seed, explosion_offset=opts.explosion_offset,
         stiffness=opts.stiffness, model_path=opts.model, delay=opts.delay, velocity_factor=opts.velocity_factor,
-        surface_energy=opts.surface_energy, library=library)
+        surface_energy=opts.surface_energy, library=library, contact=opts.contact, velocity=opts.velocity)
     sinter = dataclasses.replace(mat.SINTER, density=opts.density)
     kwargs = dict(shapes=library.templates, materials=[sinter, mat.STEEL], interactions=mat.SHATTER_INTERACTIONS,
                   walls=walls or [plane([0, 0, 0], [0, 0, 1], material=1, name="plate")],
                   effects=Effects(gravity=True, walls=True, particle_contact=particle_contact, friction=True,
                                   breakage=True),
-                  law="hooke", stiffness=opts.stiffness, dtype=opts.dtype, class_names=library.size_classes,
+                  law=opts.contact, stiffness=opts.stiffness if opts.contact == "hooke" else None, dtype=opts.dtype, class_names=library.size_classes,
                   breakage=setup)
     scene = Scene(dt=auto_dt(kwargs, opts.dt, scale=opts.dt_scale), **kwargs)
     scene.pattern_cache = cache_status
@@ -207,7 +235,13 @@ def run_impact(opts: ImpactOptions, *, library=None, return_states: bool = False
 
     check_memory(f"{opts.replicates} replicates x {initial} slots (the expected fragments)",
                  opts.replicates * (initial if opts.capacity is None else max(int(opts.capacity), initial)))
-    t_contact = math.pi * math.sqrt(parent.mass(opts.density) / opts.stiffness)
+    if opts.contact == "hooke":
+        t_contact = math.pi * math.sqrt(parent.mass(opts.density) / opts.stiffness)
+    else:   # the elastic Hertz contact time (the damped one is shorter)
+        from jaxbreak.scenes.collision import hertz_contact_time
+
+        t_contact = hertz_contact_time(parent.mass(opts.density), parent.radius,
+                                       float(scene.pairs.youngs_eff[0, 1]), opts.velocity)
     n_steps = int(math.ceil((gap / opts.velocity + 1.5 * t_contact) / scene.dt)) + 2 * opts.delay + 100
     states = [scene.make_state(capacity=n, position=pos, velocity=[0, 0, -opts.velocity],
                                orientation=random_orientations(n, 7919 * (opts.seed + r)), seed=opts.seed + r)
@@ -245,7 +279,8 @@ def run_impact(opts: ImpactOptions, *, library=None, return_states: bool = False
         "dt_scale": opts.dt_scale, **preset_summary("impact25", opts.accuracy),
         "patterns_s": patterns_s, "pattern_cache": scene.pattern_cache, "compile_s": res.timings["compile_s"], "run_s": res.timings["run_s"],
         "host_s": res.timings["host_s"], "compiles": res.timings["compiles"],
-        "breakage_delay_steps": opts.delay, "stiffness_N_per_m": opts.stiffness,
+        "breakage_delay_steps": opts.delay, "contact": opts.contact,
+        "stiffness_N_per_m": opts.stiffness if opts.contact == "hooke" else None,
         "force_law": {"A": model.force_law_A, "b": model.force_law_b, "source": source},
         "model_provenance": model.provenance,
         "psd": {c: {"mean": float(psd[:, j].mean()), "std": float(psd[:, j].std(ddof=1)) if len(psd) > 1 else 0.0}

@@ -50,7 +50,13 @@ def test_hertz_peak_force_and_restitution():
     assert elastic["max_compressive_force_N"] == pytest.approx(ref, rel=0.02)
     assert elastic["restitution"] == pytest.approx(1.0, rel=0.02)
     for e in (0.43, 0.75):
-        assert run_drop(hooke(e, contact="hertz"))["restitution"] == pytest.approx(e, rel=0.02)
+        damped = run_drop(hooke(e, contact="hertz"))
+        assert damped["restitution"] == pytest.approx(e, rel=0.02)
+        # the Tsuji dashpot lowers the peak by g_H(e) (a dimensionless ODE; here the engine's
+        # own contact law, a separate implementation, in a simulated drop); 0.02: the elastic
+        # check's tolerance, the peak sampled at the drop's default steps per contact
+        assert damped["max_compressive_force_N"] == pytest.approx(laws.hertz_peak_force_factor(e) * ref, rel=0.02)
+        assert laws.hertz_peak_force_factor(e) < 0.9          # a real reduction, not 1 within 2 %
 
 
 def test_no_tension_hooke_keeps_restitution_and_never_pulls():
@@ -122,3 +128,30 @@ def test_chunked_batch_equals_one_call_and_shows_progress(monkeypatch, capsys):
     err = capsys.readouterr().err
     assert "7 chunks" in err and "jaxbreak drop" in err
     assert f"{7 * drop._drop_chunks(n_steps)[1]}/{7 * drop._drop_chunks(n_steps)[1]}" in err
+
+
+def test_impact25_hertz_force_law_matches_simulated_drops():
+    """impact25's ``contact="hertz"`` force law (Eq. 2 with b = 2/3 at the scene's velocity,
+    analytic) against simulated Hertz drops of the resolution-8 parent at two sizes: the
+    mass exponent and the damped peak; at half the velocity the same a over-predicts the force by
+    2^{1/5} (a Hertz contact is not linear in v)."""
+    from jaxbreak.scenes.impact25 import ImpactOptions, hertz_scene_force_law
+    from jaxbreak.world.shapes import uv_sphere
+
+    def drop(d, v):
+        return run_drop(DropOptions(shape="uvsphere", resolution=8, diameter=d, density=1455.0, velocity=v,
+                                    contact="hertz", restitution=0.43, friction=0.839, gravity=False,
+                                    orientations=4, dtype="float64"))
+
+    for d, v in ((0.040, 10.0), (0.020, 10.0), (0.040, 5.0)):
+        shape = uv_sphere(d, 8)
+        ratio = shape.radius / (3 * shape.volume / (4 * math.pi)) ** (1 / 3)
+        A, b = hertz_scene_force_law(restitution=0.43, velocity=10.0, density=1455.0, radius_ratio=ratio)
+        assert b == pytest.approx(2 / 3, rel=1e-15)
+        predicted = A * shape.mass(1455.0) ** b * v
+        # 1 %: a polyhedron's vertex/facet contact against the sphere formula at its bounding
+        # radius (measured 0.1-0.6 %; the Hooke law of the same shape: ~1 %, docs/benchmarks.md)
+        want = 1.0 if v == 10.0 else 0.5 ** 0.2
+        assert drop(d, v)["max_compressive_force_N"] / predicted == pytest.approx(want, rel=0.01)
+    with pytest.raises(ValueError, match="contact"):
+        ImpactOptions(contact="mindlin")

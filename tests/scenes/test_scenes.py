@@ -167,7 +167,8 @@ def test_cli_scene_commands_and_errors(tmp_path):
     assert res.returncode == 0, res.stderr
     assert json.loads(res.stdout)["particle_steps_per_s"] > 0
     for args, word in ((["shatter", "--height", "-1"], "height"), (["chute", "--mass-flow", "0"], "mass_flow"),
-                       (["impact25", "--velocity", "-3"], "velocity"), (["bench", "--shape", "cube"], "shape")):
+                       (["impact25", "--velocity", "-3"], "velocity"),
+                       (["impact25", "--contact", "mindlin"], "contact"), (["bench", "--shape", "cube"], "shape")):
         res = run(*args)
         assert res.returncode != 0 and "Traceback" not in res.stderr
         lines = res.stderr.strip().splitlines()
