@@ -79,7 +79,8 @@ def mesh_contacts(walls, position, radius, is_sphere, rotation=None, shape_id=No
     if features is not None:
         feats = {key: v[shape_id] for key, v in features.items()}
         world = jax.vmap(nph.transform_features)(feats, rotation, position)
-        use, plane_depth, plane_point, crosses = _planar_patch_rule(walls, world["vertices"], tris, owner, chosen)
+        use, plane_depth, plane_point, crosses, facing = _planar_patch_rule(walls, world["vertices"], tris, owner, chosen,
+                                                                          position)
         at_owner = lambda x: jnp.take_along_axis(x, owner, axis=1)                   # (C, Q) -> (C, k)
         need = chosen & ~is_sphere[:, None] & ~at_owner(use) & at_owner(crosses)
         if valid is not None:
@@ -113,24 +114,34 @@ def mesh_contacts(walls, position, radius, is_sphere, rotation=None, shape_id=No
     if features is not None:   # the plane contact where a penetrating vertex is over the patch
         use = use & ~is_sphere[:, None]
         depth = jnp.where(use, plane_depth, depth)
-        normal = jnp.where(use[..., None], jnp.broadcast_to(walls.patch_normal[None], normal.shape), normal)
+        normal = jnp.where(use[..., None], facing[..., None] * walls.patch_normal[None], normal)
         point = jnp.where(use[..., None], plane_point, point)
     return depth, normal, point, overflow, sat_overflow
 
 
-def _planar_patch_rule(walls, verts, tris, owner, chosen):
+def _planar_patch_rule(walls, verts, tris, owner, chosen, centre):
     """Polyhedra on a planar patch: the plane contact of the vertices that project inside
-    the patch (identical to an analytic plane wall, seams of the patch included).
+    the patch (identical to an analytic plane wall, seams of the patch included), on the
+    side of the patch the particle's centre ``centre`` (C, 3) is on: a mesh patch is a
+    two-sided wall, as it is for spheres (:func:`~jaxbreak.physics.narrowphase.sphere_triangle`)
+    and in LIGGGHTS/EDEM.  (One-sided, a particle meeting a plate from behind its normal had
+    every vertex "penetrating" at once and was pulled through it: a chute's baffle wound
+    the wrong way launched fragments at 100 m/s.)
 
     Returns ``use`` (C, Q): a penetrating vertex projects inside a candidate triangle of
     the patch; the plane contact's depth (C, Q) and point (C, Q, 3); ``crosses`` (C, Q):
     the particle has vertices on both sides of the patch's plane (where ``use`` is False,
-    only those can touch the patch: edge-on at its boundary, the exact SAT's case)."""
+    only those can touch the patch: edge-on at its boundary, the exact SAT's case);
+    ``facing`` (C, Q): +1 where the centre is on the normal's side (or on the plane), else
+    −1 (the contact normal is ``facing`` x the patch normal)."""
     Q = walls.n_patches
     n_q = walls.patch_normal                                          # (Q, 3)
     p0 = walls.tri[jnp.argmax(walls.tri_owner[:, None] == jnp.arange(Q, dtype=walls.tri_owner.dtype)[None], 0), 0]
     off = jnp.sum(n_q * p0, -1)                                       # (Q,)
-    pen = off[None, :, None] - jnp.einsum("cvk,qk->cqv", verts, n_q)  # (C, Q, V)
+    height = jnp.einsum("ck,qk->cq", centre, n_q) - off[None, :]      # (C, Q) centre above the plane
+    facing = jnp.where(height >= 0, 1.0, -1.0).astype(verts.dtype)
+    # below the plane on the centre's side (negation is exact: the front side's numbers as before)
+    pen = facing[..., None] * (off[None, :, None] - jnp.einsum("cvk,qk->cqv", verts, n_q))  # (C, Q, V)
     # barycentric inside-test of each vertex's projection on each selected triangle
     a, b, c = tris[:, :, 0], tris[:, :, 1], tris[:, :, 2]             # (C, k, 3)
     nrm = jnp.cross(b - a, c - a)
@@ -147,8 +158,8 @@ def _planar_patch_rule(walls, verts, tris, owner, chosen):
     w = jnp.where(inside, jnp.maximum(pen, 0), 0)
     wsum = jnp.sum(w, -1)
     use = wsum > 0
-    proj = verts[:, None] + pen[..., None] * n_q[None, :, None, :]
+    proj = verts[:, None] + pen[..., None] * (facing[..., None] * n_q[None])[:, :, None, :]
     plane_point = jnp.einsum("cqv,cqvk->cqk", w, proj) / jnp.where(use, wsum, 1)[..., None]
     plane_depth = jnp.max(jnp.where(inside, pen, -jnp.inf), -1)
     crosses = jnp.any(pen > 0, -1) & jnp.any(pen < 0, -1)
-    return use, plane_depth, plane_point, crosses
+    return use, plane_depth, plane_point, crosses, facing

@@ -122,7 +122,9 @@ def chute_geometry(drop_height=1.6, width=0.7, depth=0.6, baffle_angle_deg=35.0)
     """Triangle meshes of the chute (x = conveying direction, z up; the head pulley at x = 0,
     the upper belt surface at z = drop_height): front wall below the belt, rear wall with
     an inclined baffle plate where the material stream hits it, two side walls.  Returns a
-    list of trimesh objects whose triangle normals face the inside of the chute."""
+    dict of trimesh objects whose triangle normals face the material: the inside of the
+    chute, the baffle's upper face (the stream's side).  (Mesh patches are two-sided walls;
+    the normal orients the impact statistics' pictures and the STL a user exports.)"""
     import trimesh
 
     top, bottom = drop_height + 0.4, 0.35
@@ -142,9 +144,12 @@ def chute_geometry(drop_height=1.6, width=0.7, depth=0.6, baffle_angle_deg=35.0)
     xb = depth - length * math.cos(ang)
     baffle = quad([xb, y0, zb - length * math.sin(ang)], [depth, y0, zb], [depth, y1, zb], [xb, y1, zb - length * math.sin(ang)])
     inside = np.array([depth / 2, 0.0, 0.5 * (top + bottom)])
+    # the baffle faces the stream off the head pulley (above it), not the box's centre (below it)
+    stream = np.array([0.0, 0.0, drop_height])
     meshes = {"front": front, "rear": rear, "side_a": side_a, "side_b": side_b, "baffle": baffle}
-    for m in meshes.values():      # wind every plate so that its normal faces the chute's inside
-        if np.dot(m.face_normals[0], inside - m.vertices[0]) < 0:
+    for name, m in meshes.items():      # wind every plate so that its normal faces the material
+        towards = stream if name == "baffle" else inside
+        if np.dot(m.face_normals[0], towards - m.vertices[0]) < 0:
             m.faces = m.faces[:, ::-1]
     return meshes
 

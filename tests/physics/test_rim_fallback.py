@@ -216,3 +216,31 @@ def test_cubes_tipping_over_rims_stay_on_them_and_the_list_grows(monkeypatch):
     assert off_scene.step_config().rim_capacity is None
     depth_off = _rim_depth(off, rims)
     assert np.all(depth_off.max(0) > 1e-3), depth_off.max(0)
+
+
+def test_mesh_patch_is_two_sided_for_polyhedra():
+    """A polyhedron meets a mesh plate from either side of its normal alike (as spheres do):
+    cubes falling in random orientations onto the plate wound up (+z) and wound down (−z)
+    follow the same trajectories (1e-9 m: only the triangles' vertex order differs) and
+    bounce on the plate, not pulled through it (the one-sided rule gave every vertex
+    of a cube over a plate wound away from it a contact at once: the chute's baffle launched
+    fragments at 100 m/s)."""
+    rng = np.random.default_rng(3)
+    centres = np.array([[-0.012, 0.0, 0.012], [0.0, 0.005, 0.015], [0.012, -0.004, 0.018]])
+    quats = np.array([quat_np / np.linalg.norm(quat_np) for quat_np in rng.normal(size=(3, 4))])
+    down = _plate_mesh()
+    down.faces = down.faces[:, ::-1]
+    assert _plate_mesh().face_normals[0, 2] > 0 > down.face_normals[0, 2]
+    runs = []
+    for mesh in (_plate_mesh(), down):
+        scene = _tipping_scene(mesh_walls(mesh, material=1))
+        state = scene.make_state(capacity=3, position=centres, orientation=quats, seed=0)
+        runs.append(simulate(scene, state, 40000, chunk_steps=20000, record=_pose, progress=False))
+    up, dn = runs
+    np.testing.assert_allclose(np.asarray(up.records["x"]), np.asarray(dn.records["x"]), atol=1e-9)
+    z = np.asarray(dn.records["x"])[:, :, 2]
+    speed = np.linalg.norm(np.asarray(dn.state.velocity), axis=1)
+    # on the plate (centre at least a half side above it, less the static overlap), bounced
+    # down to below the start height, and no faster than the fall from the highest start
+    assert z.min() > A * 0.99 and np.all(z[-1] < centres[:, 2]), (z.min(), z[-1])
+    assert speed.max() < math.sqrt(2 * 9.81 * centres[:, 2].max()), speed
