@@ -4,6 +4,8 @@ settings, at the same seeds, with the wall time of each run in the same process.
 
     python benchmarks/bench_accuracy_study.py            # about 25 minutes on 2 cores
     python benchmarks/bench_accuracy_study.py --quick    # 4 replicates, a smoke run
+    python benchmarks/bench_accuracy_study.py --contact-law   # the reference, balanced and the
+                                                             # Hertz rows only (~5 min), own section
 
 Paired differences.  Every run uses the same seeds, so replicate r of every setting starts
 from the same orientations and — the breakage draws being keyed by each particle's decision
@@ -179,6 +181,9 @@ def plot(rows, path):
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="4 replicates and two rows (smoke run)")
+    ap.add_argument("--contact-law", action="store_true",
+                    help="only the reference, balanced and the two Hertz rows, into docs/accuracy_contact_law.json "
+                         "and their own section (the full study's table is left as it is)")
     ap.add_argument("--replicates", type=int, default=24)
     ap.add_argument("--velocity", type=float, default=10.0)
     ap.add_argument("--from-json", action="store_true",
@@ -193,11 +198,20 @@ def main(argv=None):
     jax.config.update("jax_enable_x64", True)
 
     reps = 4 if args.quick else args.replicates
-    rows = run_rows(reps, args.velocity, ROWS[:3] if args.quick else ROWS)
+    chosen = ROWS[:3] if args.quick else ROWS
+    if args.contact_law:
+        chosen = [r for r in ROWS if r[0] in ("fine (reference)", "balanced") or r[0].startswith("Hertz")]
+    rows = run_rows(reps, args.velocity, chosen)
     ref = rows[0]
     for r in rows:
         r.update(paired(r, ref))
         r["relative_cost"] = r["run_s"] / ref["run_s"]
+    if args.contact_law:
+        from jaxbreak.io.results import write_json
+
+        result = {"machine": machine(), "velocity_m_s": args.velocity, "replicates": reps, "rows": rows}
+        write_json(os.path.join(DOCS, "accuracy_contact_law.json"), result)
+        return write_contact_law(result)
     bal = next((r for r in rows if r["label"] == "balanced"), rows[-1])
     se_rows = se_against_r(bal["psd"])
     laws = force_law((6, 8, 12, 18) if not args.quick else (8,), (20, 100, 330, 1320) if not args.quick else (100,),
@@ -243,6 +257,36 @@ def _reading(rows):
     return "\n".join(parts)
 
 
+def _row_table(rows):
+    table = ["| setting | changes | dt [s] | steps | run s | cost vs fine | PSD error (max class) | 95 % upper | "
+             "fines diff ± SE | systematic? |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        table.append(f"| {r['label']} | {r['changes']} | {r['dt_s']:.2e} | {r['steps']} | {r['run_s']:.1f} | "
+                     f"{r['relative_cost']:.2f} | {r['psd_error']:.4f} | {r['psd_error_upper95']:.4f} | "
+                     f"{r['fines_diff']:+.4f} ± {r['fines_diff_se']:.4f} | {'yes' if r['systematic'] else 'no'} |")
+    return "\n".join(table)
+
+
+def write_contact_law(result):
+    """The section "accuracy-contact-law": Hooke against Hertz-Mindlin on the outcome."""
+    rows = result["rows"]
+    write_section("accuracy-contact-law", f"""
+### Hooke against Hertz-Mindlin (`bench_accuracy_study.py --contact-law`)
+
+impact25 at {result['velocity_m_s']:g} m/s, {result['replicates']} replicates, the same seeds in every row, the
+same error measure as the table above, measured in one run with its own reference (machine:
+{result['machine']}).  The Hertz rows use sinter's and steel's moduli (G = 10 MPa and 210 GPa as in
+Table 1, ν = 0.25) and the Rayleigh-limited automatic step; "its own a": the force law of
+`impact25.hertz_scene_force_law` (the damped Hertz peak at v, b = 2/3, checked against simulated drops to
+1 % in `tests/scenes/test_drop.py`); "Hooke's a": the Hooke run's A, b (a model file calibrated for the
+other contact law).
+
+{_row_table(rows)}
+
+{_reading(rows).splitlines()[-1]}
+""")
+
+
 def write_outputs(result, *, quick):
     rows, se_rows, laws, reps = result["rows"], result["se_against_R"], result["force_law"], result["replicates"]
     velocity = result["velocity_m_s"]
@@ -250,12 +294,6 @@ def write_outputs(result, *, quick):
         print(json.dumps({k: result[k] for k in ("se_against_R",)}))
         return
     plot(rows, os.path.join(DOCS, "accuracy_error_time.png"))
-    table = ["| setting | changes | dt [s] | steps | run s | cost vs fine | PSD error (max class) | 95 % upper | "
-             "fines diff ± SE | systematic? |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-    for r in rows:
-        table.append(f"| {r['label']} | {r['changes']} | {r['dt_s']:.2e} | {r['steps']} | {r['run_s']:.1f} | "
-                     f"{r['relative_cost']:.2f} | {r['psd_error']:.4f} | {r['psd_error_upper95']:.4f} | "
-                     f"{r['fines_diff']:+.4f} ± {r['fines_diff_se']:.4f} | {'yes' if r['systematic'] else 'no'} |")
     se_table = ["| R | groups | SE of the mean PSD (largest class) | SE x √R |", "| --- | --- | --- | --- |"]
     se_table += [f"| {s['R']} | {s['groups']} | {s['se']:.4f} | {s['se'] * math.sqrt(s['R']):.4f} |" for s in se_rows]
     law_table = ["| resolution | vertices | steps per contact | a median / exact | a p05 / exact | a p95 / exact |",
@@ -275,7 +313,7 @@ same orientations and meets the same breakage draws).  Error = the largest over 
 per row (not repeated: close wall times are within the run-to-run spread).  Machine: {result['machine']}.
 Picture: `docs/accuracy_error_time.png` (Pareto front marked); numbers: `docs/accuracy_study.json`.
 
-{chr(10).join(table)}
+{_row_table(rows)}
 
 {_reading(rows)}
 
