@@ -160,30 +160,41 @@ def hooke_peak_force_factor(zeta):
     return float(g) if g.ndim == 0 else g
 
 
-def _restitution_ode(law: str, coefficient: float) -> float:
-    """Restitution of a dimensionless no-tension collision (force clamped >= 0).
+def _collision_force(law: str, coefficient: float, x, v):
+    """The dimensionless contact force (spring + dashpot, unclamped) of :func:`_collision_ode`."""
+    x = max(x, 0.0)
+    if law == "hooke":
+        return x + 2.0 * coefficient * v
+    return x**1.5 + coefficient * x**0.25 * v
+
+
+def _collision_ode(law: str, coefficient: float, dense: bool = False):
+    """The solved dimensionless no-tension collision (force clamped >= 0), until the contact ends.
 
     hooke:  x'' = −x − 2ζ x'            (ζ = coefficient)
     hertz:  x'' = −x^{3/2} − α x^{1/4} x'  (α = 2√(5/6)|β|·√(3/2), Tsuji form)
-    x(0) = 0, x'(0) = 1; contact ends when x returns to 0; e = −x'(end).
+    x(0) = 0, x'(0) = 1; contact ends when x returns to 0 (the terminal event).
     """
     from scipy.integrate import solve_ivp
 
     def rhs(_, y):
-        x, v = max(y[0], 0.0), y[1]
-        if law == "hooke":
-            f = -x - 2.0 * coefficient * v
-        else:
-            f = -x**1.5 - coefficient * x**0.25 * v
-        return [y[1], min(f, 0.0)]
+        return [y[1], min(-_collision_force(law, coefficient, y[0], y[1]), 0.0)]
 
     def back(_, y):
         return y[0]
 
     back.terminal, back.direction = True, -1
-    sol = solve_ivp(rhs, (0.0, 50.0), [0.0, 1.0], events=back, rtol=1e-11, atol=1e-13,
-                    first_step=1e-6, max_step=0.01)
-    return float(-sol.y_events[0][0][1])
+    return solve_ivp(rhs, (0.0, 50.0), [0.0, 1.0], events=back, rtol=1e-11, atol=1e-13,
+                     first_step=1e-6, max_step=0.01, dense_output=dense)
+
+
+def _restitution_ode(law: str, coefficient: float) -> float:
+    """Restitution e = −x'(end) of :func:`_collision_ode`."""
+    return float(-_collision_ode(law, coefficient).y_events[0][0][1])
+
+
+#: α of the dimensionless Hertz collision per unit Tsuji β: 2√(5/6) · √(3/2)
+_TSUJI_SCALE = 2.0 * math.sqrt(5.0 / 6.0) * math.sqrt(1.5)
 
 
 @functools.lru_cache(maxsize=256)
@@ -203,9 +214,8 @@ def hertz_damping_coefficient(e: float) -> float:
 
     if e >= 1.0:
         return 0.0
-    scale = 2.0 * math.sqrt(5.0 / 6.0) * math.sqrt(1.5)
     alpha = brentq(lambda a: _restitution_ode("hertz", a) - e, 1e-9, 20.0, xtol=1e-13)
-    return float(alpha / scale)
+    return float(alpha / _TSUJI_SCALE)
 
 
 @functools.lru_cache(maxsize=256)
@@ -214,12 +224,11 @@ def hertz_peak_force_factor(e: float) -> float:
     E*^{2/5}: the peak of the spring + Tsuji dashpot force of the ``"hertz"`` law relative to
     the undamped one (1 at e = 1; velocity-independent, the Tsuji damping being scale-free).
 
-    Solved on the dimensionless collision x'' = −x^{3/2} − α x^{1/4} x' (x(0) = 0, x'(0) = 1,
-    α from :func:`hertz_damping_coefficient`), whose elastic peak is (5/4)^{3/5}: the force
+    Solved on the dimensionless collision (:func:`_collision_ode`, α from
+    :func:`hertz_damping_coefficient`), whose elastic peak is (5/4)^{3/5}: the force
     X^{3/2} + α X^{1/4} X' sampled densely over the contact, its maximum refined by a bounded
     scalar search.  Checked against simulated drops in tests/scenes/test_drop.py.
     """
-    from scipy.integrate import solve_ivp
     from scipy.optimize import minimize_scalar
 
     e = float(e)
@@ -227,23 +236,11 @@ def hertz_peak_force_factor(e: float) -> float:
         raise ValueError(f"restitution must be in (0, 1], got {e!r}")
     if e >= 1.0:
         return 1.0
-    alpha = hertz_damping_coefficient(e) * 2.0 * math.sqrt(5.0 / 6.0) * math.sqrt(1.5)
-
-    def rhs(_, y):
-        x = max(y[0], 0.0)
-        return [y[1], min(-x**1.5 - alpha * x**0.25 * y[1], 0.0)]
-
-    def back(_, y):
-        return y[0]
-
-    back.terminal, back.direction = True, -1
-    sol = solve_ivp(rhs, (0.0, 50.0), [0.0, 1.0], events=back, rtol=1e-11, atol=1e-13,
-                    first_step=1e-6, max_step=0.01, dense_output=True)
+    alpha = hertz_damping_coefficient(e) * _TSUJI_SCALE
+    sol = _collision_ode("hertz", alpha, dense=True)
 
     def force(t):
-        x, v = sol.sol(t)
-        x = max(x, 0.0)
-        return x**1.5 + alpha * x**0.25 * v
+        return _collision_force("hertz", alpha, *sol.sol(t))
 
     t_end = float(sol.t_events[0][0])
     t = np.linspace(0.0, t_end, 4001)

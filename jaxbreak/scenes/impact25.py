@@ -124,18 +124,18 @@ def sinter_breakage(*, diameter, density, resolution, size_classes, levels, patt
         library, info = cached_library(parent, density=density, size_classes=list(size_classes),
                                        levels=levels, seed=pattern_seed, explosion_offset=explosion_offset)
         cache_status = info.status
-    if model is None and contact == "hertz":
-        parent = library.templates[0]
-        ratio = parent.radius / (3.0 * parent.volume / (4.0 * math.pi)) ** (1.0 / 3.0)
-        A, b = hertz_scene_force_law(restitution=inter.restitution, velocity=velocity, density=density,
-                                     radius_ratio=ratio)
+    if model is None:   # the embedded model with the force law of the scene's contact
+        if contact == "hertz":
+            parent = library.templates[0]
+            ratio = parent.radius / (3.0 * parent.volume / (4.0 * math.pi)) ** (1.0 / 3.0)
+            A, b = hertz_scene_force_law(restitution=inter.restitution, velocity=velocity, density=density,
+                                         radius_ratio=ratio)
+            source = (f"analytic damped Hertz peak force at {velocity:g} m/s (sinter-steel moduli and restitution, "
+                      f"the parent's bounding radius): b = 2/3, valid at this velocity only")
+        else:
+            A, b = scene_force_law(stiffness, inter.restitution)
+            source = "analytic Hooke peak force for the scene's stiffness and sinter-steel restitution"
         model = dataclasses.replace(default_model(), force_law_A=A, force_law_b=b)
-        source = (f"analytic damped Hertz peak force at {velocity:g} m/s (sinter-steel moduli and restitution, "
-                  f"the parent's bounding radius): b = 2/3, valid at this velocity only")
-    elif model is None:
-        A, b = scene_force_law(stiffness, inter.restitution)
-        model = dataclasses.replace(default_model(), force_law_A=A, force_law_b=b)
-        source = "analytic Hooke peak force for the scene's stiffness and sinter-steel restitution"
     setup = BreakageSetup(library, model, delay=delay, velocity_factor=velocity_factor, surface_energy=surface_energy)
     return library, model, setup, source, cache_status
 
