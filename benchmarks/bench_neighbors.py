@@ -6,10 +6,19 @@ case (50 mm parents among 5-6 mm fragments) unless --no-poly.  Compile time is e
 (one warm-up call); the median of --runs calls is printed.
 
     .venv/bin/python benchmarks/bench_neighbors.py [--runs 7] [--dtype float32] [--half]
+    .venv/bin/python benchmarks/bench_neighbors.py --heap [--runs 9]
+
+``--heap``: the build on a broken charge's heap (the shatter test's pattern library: 60
+intact 40 mm parents and 6 226 fragments of its templates, 8 192 slots, half list, the
+runner's skin), one grid against the two-level grid (``split_radius``, the runner's
+choice), each with the row chunks of before (2^22 candidate entries a chunk) and now
+(2^18 on CPU); the runs interleaved, medians; written to docs/benchmarks.md
+("neighbour-build").
 """
 import argparse
 import os
 import statistics
+import sys
 import time
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
@@ -58,7 +67,87 @@ def time_update(nb, nbrs, pos, rad, alive, runs):
     return statistics.median(ts)
 
 
+def shatter_heap(seed=0, n_parents=60, n_fragments=6226, capacity=8192):
+    """(positions, bounding radii, alive, skin, split radius): a heap as the shatter test's
+    charge leaves it (its library's shapes: intact parents and fragments of its templates,
+    at the charge's volume fraction), in ``capacity`` slots."""
+    from jaxbreak.broadphase.contact_lists import split_radius_for
+    from jaxbreak.scenes.shatter import ShatterOptions, shatter_scene
+
+    scene, _ = shatter_scene(ShatterOptions())
+    rad = np.array([s.radius for s in scene.all_shapes])
+    vol = np.array([s.volume for s in scene.all_shapes])
+    rng = np.random.default_rng(seed)
+    ids = np.concatenate([np.zeros(n_parents, int), rng.integers(1, len(rad), n_fragments)])
+    side = (vol[ids].sum() / 0.35) ** (1 / 3)       # bounding spheres overlap as in a heap
+    pos = np.zeros((capacity, 3))
+    pos[:len(ids)] = rng.uniform(0, side, (len(ids), 3)) * [1, 1, 0.6]
+    r = np.zeros(capacity)
+    r[:len(ids)] = rad[ids]
+    alive = np.zeros(capacity, bool)
+    alive[:len(ids)] = True
+    return pos, r, alive, 0.2 * rad.max(), split_radius_for(rad)
+
+
+def heap_main(runs):
+    """One grid vs two-level grid on the shatter heap, old vs new row chunks: a table."""
+    import dataclasses
+
+    from _common import machine, write_section
+    from jaxbreak.broadphase import neighbors as nb
+
+    pos, rad, alive, skin, split = shatter_heap()
+    pos, rad = pos.astype("float32"), rad.astype("float32")
+    one = nb.allocate(pos, rad, alive, skin=skin, half=True, method="cell")
+    two = nb.allocate(pos, rad, alive, skin=skin, half=True, method="cell", split_radius=split)
+
+    def old_chunks(n):
+        cfg = n.config
+        per_row = lambda L: max(1, min(cfg.capacity, (1 << 22) // max(L, 1)))
+        return dataclasses.replace(n, config=dataclasses.replace(
+            cfg, row_chunk=per_row(cfg.cell_capacity),
+            fine_row_chunk=per_row(cfg.fine_cell_capacity + cfg.large_cell_capacity)))
+
+    variants = {"one grid, 2^22 a chunk (before)": old_chunks(one), "one grid, 2^18 a chunk": one,
+                "two-level grid, 2^22 a chunk": old_chunks(two), "two-level grid, 2^18 a chunk (now)": two}
+    args = [jnp.asarray(v) for v in (pos, rad, alive)]
+    upd = jax.jit(nb.update)
+    ref = None
+    for n in variants.values():   # compile each, and check they are the same list
+        out = jax.block_until_ready(upd(n, *args))
+        rows = np.sort(np.asarray(out.idx), axis=1)
+        assert int(out.error) == 0
+        ref = rows if ref is None else ref
+        assert np.array_equal(rows, ref), "the variants disagree"
+    times = {k: [] for k in variants}
+    for _ in range(runs):             # interleaved: the machine's drift hits every variant
+        for k, n in variants.items():
+            t = time.perf_counter()
+            jax.block_until_ready(upd(n, *args).idx)
+            times[k].append(time.perf_counter() - t)
+    med = {k: statistics.median(v) * 1e3 for k, v in times.items()}
+    base = med["one grid, 2^22 a chunk (before)"]
+    n_alive, n_pairs = int(alive.sum()), int(np.sum(ref < len(pos)))
+    cfg1, cfg2 = one.config, two.config
+    lines = [f"`python benchmarks/bench_neighbors.py --heap --runs {runs}` — {machine()}.", "",
+             f"A broken charge's heap from the shatter test's library: {n_alive} alive of {len(pos)} slots "
+             f"(60 intact parents, bounding radius {rad.max() * 1e3:.0f} mm, and fragments of 3-10 mm), "
+             f"half list, skin {skin * 1e3:.0f} mm, {n_pairs} pairs (the same list in every variant, checked). "
+             f"One grid: cell {cfg1.cell_size * 1e3:.1f} mm, stencil capacity {cfg1.cell_capacity}. Two-level: "
+             f"split radius {split * 1e3:.2f} mm, fine cell {cfg2.fine_cell_size * 1e3:.1f} mm, a fragment reads "
+             f"{cfg2.fine_cell_capacity} fragments + {cfg2.large_cell_capacity} parents, a parent "
+             f"{cfg2.cell_capacity}. Median of {runs} interleaved builds:", "",
+             "| build | ms | vs before |", "| --- | --- | --- |"]
+    lines += [f"| {k} | {v:.1f} | {base / v:.2f}x |" for k, v in med.items()]
+    text = "\n".join(lines)
+    print(text)
+    write_section("neighbour-build", "## Neighbour-list build on a fragment heap (two-level grid)\n\n" + text + "\n")
+
+
 def main():
+    if "--heap" in sys.argv:
+        runs = int(sys.argv[sys.argv.index("--runs") + 1]) if "--runs" in sys.argv else 9
+        return heap_main(runs)
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=7)
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])

@@ -132,7 +132,8 @@ def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=No
     nbrs = nb.allocate(np.asarray(state.position), radius, np.asarray(state.alive), skin=skin,
                        half=True, capacity_multiplier=capacity_multiplier, box_lower=lo, box_upper=hi,
                        max_radius=max(radii), cell_size=cell_size,
-                       max_neighbors=max_neighbors, cell_capacity=cell_capacity)
+                       max_neighbors=max_neighbors, cell_capacity=cell_capacity,
+                       split_radius=split_radius_for(radii))
     C, K = nbrs.idx.shape
     count = lambda: int(jnp.sum(_bounding_overlap(nbrs.idx, state.position, jnp.asarray(radius), state.alive)))
     n_real = int(jnp.sum(nbrs.idx < C))
@@ -180,6 +181,17 @@ def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=No
                        seen_key=jnp.asarray(state.key) if separation_cache else None,
                        max_class=None if buckets is None else jnp.zeros((2, len(buckets)), jnp.int32))
     return _build_wall_list(params, pstate, state.position, jnp.asarray(radius), state.alive)
+
+
+def split_radius_for(radii) -> float | None:
+    """The split radius of the two-level neighbour grid (:func:`jaxbreak.broadphase.
+    neighbors._build_split`) for a scene whose shapes have these bounding radii [m]: the
+    largest at most half the largest (fragments beside their parents: a fine cell of at
+    most ~half the coarse one, ~1/8 of its stencil); None when no shape is that small
+    (one grid: a monodisperse or nearly monodisperse scene gains nothing)."""
+    radii = np.asarray(radii, np.float64)
+    small = radii[radii <= 0.5 * radii.max()] if radii.size else radii
+    return float(small.max()) if small.size else None
 
 
 def _compacted(mask, capacity: int, bit):
@@ -239,7 +251,8 @@ def reallocate_pairs(scene, params, state, old: PairState, start: PairState | No
     # breaking charge's rows 2.4x longer than needed)
     other = bool(err & nb.RADIUS_OVERFLOW)
     k = (2 if err & nb.NEIGHBOR_OVERFLOW or other else 1) * cfg.max_neighbors
-    cells = (2 if err & nb.CELL_OVERFLOW or other else 1) * cfg.cell_capacity if cfg.method == "cell" else None
+    factor = 2 if err & nb.CELL_OVERFLOW or other else 1
+    cells = tuple(factor * c for c in cfg.cell_capacities) if cfg.method == "cell" else None
 
     def grown(slots, seen, bit):
         if slots is None:
@@ -261,8 +274,9 @@ def reallocate_pairs(scene, params, state, old: PairState, start: PairState | No
                                wall_capacity="auto" if wall is not None else None,
                                mesh_capacity="auto" if mesh is not None else None, separation_cache=False)
         k = max(k, ahead.nbrs.config.max_neighbors)
-        if cells is not None and ahead.nbrs.config.method == "cell":
-            cells = max(cells, ahead.nbrs.config.cell_capacity)
+        if cells is not None and ahead.nbrs.config.method == "cell" and \
+                len(ahead.nbrs.config.cell_capacities) == len(cells):
+            cells = tuple(max(a, b) for a, b in zip(cells, ahead.nbrs.config.cell_capacities))
         if active is not None:
             active = max(active, ahead.active_slots.shape[0])
         if candidates is not None:
@@ -271,6 +285,8 @@ def reallocate_pairs(scene, params, state, old: PairState, start: PairState | No
             wall = max(wall, ahead.wall_slots.shape[0])
         if mesh is not None:
             mesh = max(mesh, ahead.mesh_slots.shape[0])
+    if cells is not None and len(cells) == 1:
+        cells = cells[0]
     new = allocate_pairs(scene, params, state, max_neighbors=k, cell_capacity=cells, active_capacity=active,
                          wall_capacity=wall, candidate_capacity=candidates, separation_cache=old.gap is not None,
                          mesh_capacity=mesh)

@@ -158,8 +158,22 @@ OVERFLOW_BITS = int(LIST_OVERFLOW)
 # Relative safety margin between the largest pair span the grid must resolve and the
 # span it is built for; covers floating point rounding of the cell coordinates.
 _SPAN_MARGIN = 1e-3
-# Upper bound on the number of elements of the per-chunk candidate arrays.
-_CHUNK_ELEMENTS = 1 << 22
+# Upper bound on the number of elements of the per-chunk candidate arrays.  On CPU a
+# chunk's (rows, stencil) arrays should stay in cache: on a fragment heap (6 286 live of
+# 8 192 slots, stencils of 2 057) a build took 225 ms with 2^22 elements a chunk, ~100 ms
+# with 2^18 (and only as many rows as are live are evaluated, in fewer wasted rows).
+_CHUNK_ELEMENTS_CPU = 1 << 18
+_CHUNK_ELEMENTS_ACCELERATOR = 1 << 22
+
+
+def _chunk_elements() -> int:
+    return _CHUNK_ELEMENTS_CPU if jax.default_backend() == "cpu" else _CHUNK_ELEMENTS_ACCELERATOR
+
+
+def _row_chunk(capacity: int, per_row: int) -> int:
+    """Rows a chunk of the build evaluates (static): the candidate arrays of one chunk
+    hold at most :func:`_chunk_elements` entries."""
+    return max(1, min(int(capacity), _chunk_elements() // max(int(per_row), 1)))
 # Up to this capacity, allocate() measures K with the dense method (one compilation less).
 _DENSE_MEASURE_LIMIT = 4096
 
@@ -196,11 +210,33 @@ class NeighborConfig:
     requested_cell_size: Optional[float] = None
     requested_max_radius: Optional[float] = None
     max_cells: int = 1 << 21
+    # --- two-level grid (method == "cell" with a split radius; see _build_split) ---
+    split_radius: Optional[float] = None  # particles with r <= split_radius are "small"
+    fine_cell_size: float = 0.0           # the fine grid's cell, ~2 split_radius + skin
+    fine_grid_shape: tuple = ()           # (same lower corner as the coarse grid)
+    fine_supported_span: float = 0.0
+    fine_cell_capacity: int = 1   # small particles in a small row's fine stencil
+    large_cell_capacity: int = 1  # large particles in a small row's coarse stencil
+    fine_row_chunk: int = 1       # small rows processed per chunk
 
     @property
     def num_cells(self) -> int:
         nx, ny, nz = self.grid_shape
         return nx * ny * nz
+
+    @property
+    def cell_capacities(self) -> tuple:
+        """The stencil capacities: ``(cell_capacity,)``, with a split radius
+        ``(cell_capacity, fine_cell_capacity, large_cell_capacity)``."""
+        if self.split_radius is None:
+            return (self.cell_capacity,)
+        return (self.cell_capacity, self.fine_cell_capacity, self.large_cell_capacity)
+
+    def fine_view(self) -> "NeighborConfig":
+        """The fine grid as a config of its own (reach 1), for the shared grid helpers."""
+        return dataclasses.replace(self, cell_size=self.fine_cell_size, grid_shape=self.fine_grid_shape, reach=1,
+                                   supported_span=self.fine_supported_span, cell_capacity=self.fine_cell_capacity,
+                                   row_chunk=self.fine_row_chunk, split_radius=None)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -459,7 +495,78 @@ def _stencil_slots(cfg: NeighborConfig, cell_i, start):
     return slots, o < end[-1], end[-1]
 
 
+def _split_grids(cfg: NeighborConfig, pos, rad, live):
+    """The three sorted grids of a two-level list: ``(small, large, coarse, fine, large_grid,
+    err)``; ``coarse``/``fine``/``large_grid`` each ``(cell, order, start)``: every live
+    particle on the coarse grid, the small ones on the fine grid, the large ones alone on
+    the coarse grid."""
+    small = live & (rad <= jnp.asarray(cfg.split_radius, rad.dtype))
+    large = live & ~small
+    cell, order, start, err = _cell_grid(cfg, pos, rad, live)
+    fine = cfg.fine_view()
+    cell_f, order_f, start_f, err_f = _cell_grid(fine, pos, rad, small)
+    _, order_l, start_l, _ = _cell_grid(cfg, pos, rad, large)
+    return small, large, (cell, order, start), (cell_f, order_f, start_f), (order_l, start_l), err | err_f
+
+
+def _build_split(cfg: NeighborConfig, pos, rad, live, count_only=False):
+    """The two-level cell list of a polydisperse heap (fragments beside their parents).
+
+    With one grid the cell is set by the largest particles (``2 r_max + skin``) and a
+    fragment's stencil holds hundreds of other fragments it can never touch.  Here the
+    particles with ``r <= split_radius`` ("small") are also hashed on a fine grid of cell
+    ``2 split_radius + skin``: a small row scans the small particles of its fine stencil
+    and the large particles of its coarse stencil (a separate sort of the large ones), a
+    large row scans every particle of its coarse stencil.  Every pair is found from both of
+    its rows exactly as with one grid (small-small on the fine grid, any pair with a large
+    particle on the coarse one), so the half list's owner filter keeps the same pairs: the
+    list equals the one-grid list (tested), at about ``(a_fine / a_coarse)^3`` of its cost
+    for the small rows.
+    """
+    c = cfg.capacity
+    k = cfg.max_neighbors
+    small, large, (cell, order, start), (cell_f, order_f, start_f), (order_l, start_l), err = \
+        _split_grids(cfg, pos, rad, live)
+    fine = cfg.fine_view()
+    large_view = dataclasses.replace(cfg, cell_capacity=cfg.large_cell_capacity)
+
+    def test(i, j, valid, row_live):
+        m = valid & row_live[i] & (j != i) & _pair_test(pos[i], pos[j], rad[i], rad[j], cfg.skin)
+        return m & _owns(i, j) if cfg.half else m
+
+    def large_row(i):
+        s, valid, total = _stencil_slots(cfg, cell[i], start)
+        j = order[jnp.minimum(s, c - 1)]
+        return j, test(i, j, valid, large), large[i] & (total > cfg.cell_capacity)
+
+    def small_row(i):
+        s_f, valid_f, total_f = _stencil_slots(fine, cell_f[i], start_f)
+        s_l, valid_l, total_l = _stencil_slots(large_view, cell[i], start_l)
+        j = jnp.concatenate([order_f[jnp.minimum(s_f, c - 1)], order_l[jnp.minimum(s_l, c - 1)]])
+        m = test(i, j, jnp.concatenate([valid_f, valid_l]), small)
+        over = small[i] & ((total_f > cfg.fine_cell_capacity) | (total_l > cfg.large_cell_capacity))
+        return j, m, over
+
+    def finish(out):
+        j, m, over = out
+        if count_only:
+            return jnp.sum(m.astype(jnp.int32), axis=1)
+        found, n = _compact(j, m, k, c)
+        return found, n, over
+
+    out_l = _map_rows(cfg, large_row, finish, c, large)
+    out_s = _map_rows(fine, small_row, finish, c, small)
+    if count_only:
+        return jnp.where(large, out_l, out_s)
+    idx = jnp.where(large[:, None], out_l[0], out_s[0])
+    counts = jnp.where(large, out_l[1], out_s[1])
+    over = jnp.any(out_l[2]) | jnp.any(out_s[2])
+    return idx, counts, err | jnp.where(over, CELL_OVERFLOW, 0).astype(jnp.int32)
+
+
 def _build_cell(cfg: NeighborConfig, pos, rad, live, count_only=False):
+    if cfg.split_radius is not None:
+        return _build_split(cfg, pos, rad, live, count_only)
     c = cfg.capacity
     k = cfg.max_neighbors
     cell, order, start, err = _cell_grid(cfg, pos, rad, live)
@@ -702,6 +809,36 @@ def _max_segment(cfg: NeighborConfig, positions, radii, alive):
 
 
 @functools.partial(jax.jit, static_argnums=0)
+def _max_split_segments(cfg: NeighborConfig, positions, radii, alive):
+    """The fullest stencils of a two-level list: (every particle around a large row,
+    small particles in a small row's fine stencil, large ones in its coarse stencil)."""
+    pos, rad, live, _ = _sanitize(positions, radii, alive)
+    small, large, (cell, _, start), (cell_f, _, start_f), (_, start_l), _ = _split_grids(cfg, pos, rad, live)
+    fine = cfg.fine_view()
+
+    def count(view, cells, table, rows):
+        a, b = jax.vmap(lambda ci: _segments(view, ci, table))(cells)
+        return jnp.max(jnp.where(rows, jnp.sum(b - a, axis=1), 0))
+
+    return count(cfg, cell, start, large), count(fine, cell_f, start_f, small), count(cfg, cell, start_l, small)
+
+
+def _fine_grid(lower_shape_cell, split_radius, skin, max_cells):
+    """The fine grid of a two-level list over the coarse grid's box: ``(shape, cell,
+    supported_span)`` for pairs of particles of radius <= ``split_radius``."""
+    _, shape_c, a_c = lower_shape_cell
+    span_cells = (2.0 * split_radius + skin) * (1.0 + 2.0 * _SPAN_MARGIN)
+    a = max(span_cells, 1e-30)
+    ext = np.asarray(shape_c, np.float64) * a_c
+    while True:
+        shape = np.maximum(1, np.ceil(ext / a - 1e-9)).astype(np.int64)
+        if int(np.prod(shape)) <= max_cells:
+            break
+        a *= 1.25 * (np.prod(shape) / max_cells) ** (1.0 / 3.0)
+    return tuple(int(v) for v in shape), float(a), float(a / (1.0 + _SPAN_MARGIN))
+
+
+@functools.partial(jax.jit, static_argnums=0)
 def _max_count(cfg: NeighborConfig, positions, radii, alive):
     pos, rad, live, _ = _sanitize(positions, radii, alive)
     fn = _build_cell if cfg.method == "cell" else _build_dense
@@ -709,7 +846,7 @@ def _max_count(cfg: NeighborConfig, positions, radii, alive):
 
 
 def _dense_counting_config(cfg: NeighborConfig) -> NeighborConfig:
-    chunk = max(1, min(cfg.capacity, _CHUNK_ELEMENTS // cfg.capacity))
+    chunk = _row_chunk(cfg.capacity, cfg.capacity)
     return dataclasses.replace(cfg, method="dense", row_chunk=chunk)
 
 
@@ -724,8 +861,9 @@ def _max_segment_and_count(cfg: NeighborConfig, positions, radii, alive):
 def config_with_capacity(cfg: NeighborConfig, capacity: int) -> NeighborConfig:
     """``cfg`` for ``capacity`` slots (everything else kept; the row chunk re-bounded)."""
     per_row = capacity if cfg.method == "dense" else cfg.cell_capacity
-    row_chunk = max(1, min(capacity, _CHUNK_ELEMENTS // max(per_row, 1)))
-    return dataclasses.replace(cfg, capacity=int(capacity), row_chunk=row_chunk)
+    row_chunk = _row_chunk(capacity, per_row)
+    fine_chunk = _row_chunk(capacity, cfg.fine_cell_capacity + cfg.large_cell_capacity)
+    return dataclasses.replace(cfg, capacity=int(capacity), row_chunk=row_chunk, fine_row_chunk=fine_chunk)
 
 
 def allocate(
@@ -746,6 +884,7 @@ def allocate(
     cell_capacity: Optional[int] = None,
     row_chunk: Optional[int] = None,
     max_cells: int = 1 << 21,
+    split_radius: Optional[float] = None,
     _grow_from: Optional[NeighborConfig] = None,
 ) -> NeighborList:
     """Measure the static sizes on the host and build the first list (not jittable).
@@ -768,7 +907,12 @@ def allocate(
       max_radius: the largest bounding radius the grid must support (default: the
         largest alive radius now).  Set it if larger particles can appear later.
       max_neighbors, cell_capacity: force the static sizes ``K`` and ``L`` instead of
-        measuring them.
+        measuring them (with a split radius ``cell_capacity`` may be the tuple of
+        :attr:`NeighborConfig.cell_capacities`; an int sets the coarse one only).
+      split_radius: ``"cell"`` only: a two-level grid (:func:`_build_split`) for
+        polydisperse states; particles of bounding radius <= this are also hashed on a
+        fine grid of cell ``2 split_radius + skin``.  The list is the same; the build
+        costs less where many small particles sit beside a few large ones.  None: one grid.
       row_chunk: rows processed per chunk (bounds the memory of the candidate arrays;
         default: automatic).
       max_cells: upper bound on the number of grid cells (the cell size grows if needed).
@@ -811,9 +955,20 @@ def allocate(
         if not math.isfinite(max_radius) or max_radius < 0:
             raise ValueError(f"max_radius must be finite and >= 0, got {max_radius!r}")
     max_neighbors = optional_positive_int(max_neighbors, "max_neighbors")
+    forced_cells = None
+    if isinstance(cell_capacity, tuple):
+        if split_radius is None or len(cell_capacity) != 3:
+            raise ValueError("cell_capacity may be a tuple only with a split_radius: "
+                             f"(coarse, fine, large) stencil capacities, got {cell_capacity!r}")
+        forced_cells = tuple(optional_positive_int(x, "cell_capacity") for x in cell_capacity)
+        cell_capacity = forced_cells[0]
     cell_capacity = optional_positive_int(cell_capacity, "cell_capacity")
     row_chunk = optional_positive_int(row_chunk, "row_chunk")
     max_cells = optional_positive_int(max_cells, "max_cells")
+    if split_radius is not None:
+        split_radius = float(split_radius)
+        if not math.isfinite(split_radius) or split_radius < 0:
+            raise ValueError(f"split_radius must be finite and >= 0, got {split_radius!r}")
     dense_threshold = int(dense_threshold)
     if method == "auto":
         method = "dense" if c <= dense_threshold else "cell"
@@ -839,7 +994,30 @@ def allocate(
         return max(1, int(math.ceil(n * capacity_multiplier)))
 
     measured_count = None
-    if method == "cell":
+    if method != "cell":
+        split_radius = None
+    if split_radius is not None:
+        fshape, fa, fsupported = _fine_grid((lo, shape, a), split_radius, skin, max_cells)
+        base = dataclasses.replace(base, split_radius=split_radius, fine_cell_size=fa, fine_grid_shape=fshape,
+                                   fine_supported_span=fsupported)
+        segs = _max_split_segments(base, jpos, jrad, jalv)
+        caps = [grow(int(x)) for x in segs] if forced_cells is None else list(forced_cells)
+        if cell_capacity is not None:
+            caps[0] = cell_capacity
+        prev = _grow_from
+        if (prev is not None and prev.split_radius == split_radius and prev.cell_size == a and prev.reach == reach
+                and prev.fine_cell_size == fa):
+            caps = [max(x, y) for x, y in zip(caps, prev.cell_capacities)]
+        cell_capacity = caps[0]
+        small_row = caps[1] + caps[2]
+        fine_chunk = _row_chunk(c, small_row)
+        base = dataclasses.replace(base, fine_cell_capacity=caps[1], large_cell_capacity=caps[2],
+                                   fine_row_chunk=fine_chunk)
+        if c <= _DENSE_MEASURE_LIMIT and max_neighbors is None:   # the same pairs, one compile less
+            measured_count = int(_max_count(_dense_counting_config(base), jpos, jrad, jalv))
+    if method == "cell" and split_radius is not None:
+        per_row = cell_capacity
+    elif method == "cell":
         seg = None
         if c <= _DENSE_MEASURE_LIMIT and max_neighbors is None:
             seg, cnt = _max_segment_and_count(base, jpos, jrad, jalv)
@@ -857,7 +1035,7 @@ def allocate(
         cell_capacity = 1
         per_row = c
     if row_chunk is None:
-        row_chunk = max(1, min(c, _CHUNK_ELEMENTS // max(per_row, 1)))
+        row_chunk = _row_chunk(c, per_row)
     row_chunk = min(row_chunk, c)
     base = dataclasses.replace(base, cell_capacity=cell_capacity, row_chunk=row_chunk)
     if max_neighbors is None:
@@ -893,6 +1071,6 @@ def reallocate(nbrs: NeighborList, positions, radii, alive, *,
     common = dict(
         skin=cfg.skin, capacity_multiplier=mult, half=cfg.half, box_lower=cfg.box_lower,
         box_upper=cfg.box_upper, method=cfg.method, cell_size=cfg.requested_cell_size,
-        max_radius=cfg.requested_max_radius, max_cells=cfg.max_cells,
+        max_radius=cfg.requested_max_radius, max_cells=cfg.max_cells, split_radius=cfg.split_radius,
     )
     return allocate(positions, radii, alive, _grow_from=cfg, **common)
