@@ -410,6 +410,7 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
 
     t_start = time.perf_counter()
     retried_nonfinite = False     # this chunk was re-run after a non-finite state with a capacity overflow
+    rerun = False                 # this chunk was re-run with grown lists or slots
     shrinks = 0                   # times the pair lists / size classes were cut after a burst
     # the run's maxima (the lists count per chunk)
     seen = {"max_active": 0, "max_candidates": 0, "max_wall": 0, "max_mesh": 0}
@@ -461,18 +462,9 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
                 # than its list held: twice as long
                 cfg = dataclasses.replace(cfg, **{field: 2 * getattr(cfg, field)})
                 grew = True
-        needed = None
-        for bit, field, k in ((ErrorCode.PAIR_BUCKET_OVERFLOW, "pair_capacity", 0),
-                              (ErrorCode.SAT_OVERFLOW, "sat_capacity", 1)):
-            if (new_bits & bit) and getattr(cfg, field) is not None:
-                # a size class's list (candidates; those the facing faces leave) was too short:
-                # size every class for 1.5 x the chunk's end and its peak step (fragments keep
-                # appearing; a re-run costs a compile and a chunk), at least doubling the one
-                # that overflowed (_class_needs)
-                if needed is None:   # one pass over the pairs sizes both lists
-                    needed = _class_needs(cfg, params, new_state, new_pairs, new_pairs)
-                cfg = dataclasses.replace(cfg, **{field: _grown_capacity(getattr(cfg, field), needed[k])})
-                grew = True
+        classes = _grown_classes(cfg, new_bits, lambda: _class_needs(cfg, params, new_state, new_pairs, new_pairs))
+        if classes is not None:
+            cfg, grew = classes, True
         if pairs is not None and bool(overflowed(new_pairs)):
             # a larger neighbour list (from the chunk's start, sized for its end as well)
             pairs, end_list = reallocate_pairs(scene, params, state, new_pairs, start=pairs, end_state=new_state,
@@ -488,6 +480,7 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
         if grew:
             _check_footprint(fail, state, pairs, "growing the contact lists", cfg)
             reallocations += 1
+            rerun = True
             continue
         if (new_bits & ErrorCode.SLOT_OVERFLOW) and slots.growing:
             if slots.window >= slots.limit:
@@ -509,13 +502,15 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
             if pairs is not None:
                 pairs = resize_pairs(pairs, grown, cfg.n_planes)
             reallocations += 1
+            rerun = True
             continue
         state, pairs = new_state, new_pairs
         retried_nonfinite = False
         live_before, n_live = n_live, int(np.sum(np.asarray(state.alive)))
+        may_shrink, rerun = _may_cut_lists(scene, state, rerun), False
         if pairs is not None:
             seen = {k: max(v, int(getattr(pairs, k))) for k, v in seen.items() if getattr(pairs, k) is not None}
-            if shrinks < _MAX_SHRINKS and done + n < n_steps and n_live <= 1.01 * live_before:
+            if may_shrink and shrinks < _MAX_SHRINKS and done + n < n_steps and n_live <= 1.01 * live_before:
                 # after a burst (fragments flying apart) every step pays for the burst's lists
                 # and size classes: those at most half used are cut (one compile for all); not
                 # while breakage still adds particles (the lists were sized for what follows)
@@ -611,6 +606,42 @@ def _class_needs(cfg, params, end_state, end_list, counted):
         needed = tuple(e if p is None else tuple(max(a, b) for a, b in zip(e, p)) for e, p in zip(needed, peak))
     pair, sat = needed
     return pair, tuple(max(s, p // 2) for s, p in zip(sat, pair))
+
+
+def _may_cut_lists(scene, state, rerun: bool) -> bool:
+    """Whether the pair lists and size classes may be cut after this chunk (they are cut
+    only where at most half used, :func:`~jaxbreak.broadphase.contact_lists.shrink_if_slack`):
+    only lists a finished burst left too long.  Not those a re-run of this chunk (``rerun``)
+    just sized for what comes (a charge landing grows them, its impact follows), and in a
+    breakage scene not before anything broke (the burst is still ahead: a 40-particle charge
+    cut its lists right before its impact and then re-ran that chunk three times)."""
+    if rerun:
+        return False
+    return not (scene.effects.breakage and int(np.max(np.asarray(state.breakage_events))) == 0)
+
+
+def _grown_classes(cfg, bits: int, needs: Callable):
+    """``cfg`` with the polyhedron size-class lists grown after a chunk whose error ``bits``
+    say one overflowed, else None.  ``needs()`` -> (pair, sat) capacities (:func:`_class_needs`).
+
+    A class list (candidates; those the facing faces leave) too short: every class sized for
+    1.5 x the chunk's end and its peak step (fragments keep appearing; a re-run costs a compile
+    and a chunk), at least doubling the one that overflowed.  A class list that overflowed
+    also hid how many of its pairs the full SAT needs (it saw only those the short list held):
+    its full-SAT list grows with it to the measured need, or the re-run overflows that one
+    next (a second compile and re-run, seen twice on a 40-particle charge)."""
+    class_bit, sat_bit = bits & ErrorCode.PAIR_BUCKET_OVERFLOW, bits & ErrorCode.SAT_OVERFLOW
+    if not ((class_bit and cfg.pair_capacity is not None) or (sat_bit and cfg.sat_capacity is not None)):
+        return None
+    pair, sat = needs()      # one pass over the pairs sizes both lists
+    if class_bit and cfg.pair_capacity is not None:
+        cfg = dataclasses.replace(cfg, pair_capacity=_grown_capacity(cfg.pair_capacity, pair))
+    if cfg.sat_capacity is not None:
+        if sat_bit:
+            cfg = dataclasses.replace(cfg, sat_capacity=_grown_capacity(cfg.sat_capacity, sat))
+        elif class_bit:
+            cfg = dataclasses.replace(cfg, sat_capacity=tuple(max(a, b) for a, b in zip(cfg.sat_capacity, sat)))
+    return cfg
 
 
 def _slots_needed(cfg, n, record, batched, params, state, pairs, limit, max_capacity) -> int:

@@ -267,7 +267,9 @@ def reallocate_pairs(scene, params, state, old: PairState, start: PairState | No
                                                              ErrorCode.CANDIDATE_OVERFLOW)
     wall = grown(old.wall_slots, old.max_wall, ErrorCode.WALL_LIST_OVERFLOW)
     mesh = grown(old.mesh_slots, old.max_mesh, ErrorCode.MESH_LIST_OVERFLOW)
-    if grow_list and end_state is not None:
+    # the active-pair list too: a truncated one hid what the size classes need (they count
+    # only the pairs it held), and the re-run overflowed them next (a 40-particle charge)
+    if (grow_list or err & ErrorCode.CONTACT_OVERFLOW) and end_state is not None:
         # the sizes the end state needs (x the allocation's multiplier): a better guess than 2x
         ahead = allocate_pairs(scene, params, end_state, max_neighbors=None,
                                active_capacity="auto" if active is not None else None,
