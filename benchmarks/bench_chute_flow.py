@@ -4,7 +4,8 @@
     JAX_PLATFORMS=cpu python benchmarks/bench_chute_flow.py [DURATION] [--no-breakage] [--checkpoint FILE]
 
 Prints one JSON object: timings (patterns, compile, run), steps per second, particles in
-the domain over time (every chunk), mass fed / out / in the domain and the PSDs.  Long:
+the domain over time (every chunk), mass fed / out / in the domain, the PSDs and the wall
+impact statistics (per wall: impacts, breakage events, energy histograms with their edges).  Long:
 run it by hand, not in the test suite.  ``--checkpoint FILE``: the run's carry is written
 to FILE every 5 minutes and, where FILE exists, the run resumes from it (the same options:
 a 1 s run with breakage takes hours on 2 cores, over several sittings); the timings then
@@ -45,7 +46,10 @@ def main(argv):
                                 "n_alive": np.asarray(rec["n_alive"])[::every].tolist()},
         **{k: out[k] for k in ("mass_fed_kg", "mass_out_kg", "mass_in_domain_kg", "psd_fed", "psd_outlet",
                                "psd_in_domain", "fines_outlet_mass_fraction", "n_breakage_events")},
-        "wall_impacts": {k: v.get("n_impacts") for k, v in out["wall_impacts"].items()},
+        # per wall: impacts, breakage events located there and the normal / tangential /
+        # specific impact-energy histograms with their bin edges (what issue 13 asks the
+        # long run to show beside the outlet PSD)
+        "wall_impacts": out["wall_impacts"],
     }
     print(json.dumps(result, indent=1))
 
