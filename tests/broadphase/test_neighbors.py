@@ -33,6 +33,22 @@ def polydisperse(seed, c=480, dtype="float64", dead_frac=0.2, box=0.35):
     return pos.astype(dtype), rad.astype(dtype), alive
 
 
+def moved_deaths_births(pos, rad, alive, *, seed, jitter, kill_every, dtype):
+    """``(pos, rad, alive, born)`` after a random motion of up to ``jitter`` [m], the death of
+    every ``kill_every``-th alive particle and the birth of 5.5 mm fragments in every other
+    dead slot (``born``), at random places in the 0.35 m box."""
+    rng = np.random.default_rng(seed)
+    pos2 = (pos + rng.uniform(-jitter, jitter, pos.shape)).astype(dtype)
+    alive2 = alive.copy()
+    alive2[np.flatnonzero(alive)[::kill_every]] = False
+    born = np.flatnonzero(~alive)[::2]
+    alive2[born] = True
+    pos2[born] = rng.uniform(0.0, 0.35, (len(born), 3))
+    rad2 = rad.copy()
+    rad2[born] = 0.0055
+    return pos2, rad2, alive2, born
+
+
 def brute_pairs(pos, rad, alive, skin, half, rtol=1e-5):
     """Pairs (i, j) with |x_i-x_j| < r_i+r_j+skin, in float64 from the given values.
 
@@ -106,15 +122,7 @@ def test_matches_brute_force(method, half, dtype):
     assert_matches(nbrs, pos, rad, alive, SKIN)
 
     # rebuild under an outer jit after motion, deaths and births: same shapes, exact
-    rng = np.random.default_rng(2)
-    pos2 = (pos + rng.uniform(-0.01, 0.01, pos.shape)).astype(dtype)
-    alive2 = alive.copy()
-    alive2[np.flatnonzero(alive)[::7]] = False
-    born = np.flatnonzero(~alive)[::2]
-    alive2[born] = True
-    pos2[born] = rng.uniform(0.0, 0.35, (len(born), 3))
-    rad2 = rad.copy()
-    rad2[born] = 0.0055
+    pos2, rad2, alive2, _ = moved_deaths_births(pos, rad, alive, seed=2, jitter=0.01, kill_every=7, dtype=dtype)
     n2 = nb.update(nbrs, jnp.asarray(pos2), jnp.asarray(rad2), jnp.asarray(alive2))  # jitted
     assert n2.idx.shape == nbrs.idx.shape
     if bool(nb.did_overflow(n2)):  # sizes were measured on the first configuration

@@ -10,7 +10,7 @@ import jax
 from jaxbreak.broadphase import neighbors as nb
 from jaxbreak.broadphase.contact_lists import split_radius_for
 
-from test_neighbors import SKIN, assert_matches, brute_pairs, list_pairs, polydisperse
+from test_neighbors import SKIN, assert_matches, brute_pairs, list_pairs, moved_deaths_births, polydisperse
 
 SPLIT = 0.006   # polydisperse(): fragments of 5-6 mm beside 10 % parents of 50 mm
 
@@ -31,15 +31,7 @@ def test_split_grid_equals_one_grid_and_brute_force(half, dtype):
     assert list_pairs(two) == list_pairs(one)
 
     # motion, deaths and births of fragments and of a parent, rebuilt under jit
-    rng = np.random.default_rng(12)
-    pos2 = (pos + rng.uniform(-0.004, 0.004, pos.shape)).astype(dtype)
-    alive2 = alive.copy()
-    alive2[np.flatnonzero(alive)[::9]] = False
-    born = np.flatnonzero(~alive)[::2]
-    alive2[born] = True
-    pos2[born] = rng.uniform(0.0, 0.35, (len(born), 3))
-    rad2 = rad.copy()
-    rad2[born] = 0.0055
+    pos2, rad2, alive2, born = moved_deaths_births(pos, rad, alive, seed=12, jitter=0.004, kill_every=9, dtype=dtype)
     rad2[born[0]] = 0.05                      # a large one appears too
     lists = [jax.jit(nb.update)(n, pos2, rad2, alive2) for n in (one, two)]
     lists = [nb.reallocate(n, pos2, rad2, alive2) if bool(nb.did_overflow(n)) else n for n in lists]
