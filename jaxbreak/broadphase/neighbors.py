@@ -530,20 +530,14 @@ def _build_split(cfg: NeighborConfig, pos, rad, live, count_only=False):
     fine = cfg.fine_view()
     large_view = dataclasses.replace(cfg, cell_capacity=cfg.large_cell_capacity)
 
-    def test(i, j, valid, row_live):
-        m = valid & row_live[i] & (j != i) & _pair_test(pos[i], pos[j], rad[i], rad[j], cfg.skin)
-        return m & _owns(i, j) if cfg.half else m
-
-    def large_row(i):
-        s, valid, total = _stencil_slots(cfg, cell[i], start)
-        j = order[jnp.minimum(s, c - 1)]
-        return j, test(i, j, valid, large), large[i] & (total > cfg.cell_capacity)
-
     def small_row(i):
         s_f, valid_f, total_f = _stencil_slots(fine, cell_f[i], start_f)
         s_l, valid_l, total_l = _stencil_slots(large_view, cell[i], start_l)
         j = jnp.concatenate([order_f[jnp.minimum(s_f, c - 1)], order_l[jnp.minimum(s_l, c - 1)]])
-        m = test(i, j, jnp.concatenate([valid_f, valid_l]), small)
+        valid = jnp.concatenate([valid_f, valid_l])
+        m = valid & small[i] & (j != i) & _pair_test(pos[i], pos[j], rad[i], rad[j], cfg.skin)
+        if cfg.half:
+            m = m & _owns(i, j)
         over = small[i] & ((total_f > cfg.fine_cell_capacity) | (total_l > cfg.large_cell_capacity))
         return j, m, over
 
@@ -554,7 +548,7 @@ def _build_split(cfg: NeighborConfig, pos, rad, live, count_only=False):
         found, n = _compact(j, m, k, c)
         return found, n, over
 
-    out_l = _map_rows(cfg, large_row, finish, c, large)
+    out_l = _coarse_rows(cfg, pos, rad, large, (cell, order, start), count_only)
     out_s = _map_rows(fine, small_row, finish, c, small)
     if count_only:
         return jnp.where(large, out_l, out_s)
@@ -564,12 +558,13 @@ def _build_split(cfg: NeighborConfig, pos, rad, live, count_only=False):
     return idx, counts, err | jnp.where(over, CELL_OVERFLOW, 0).astype(jnp.int32)
 
 
-def _build_cell(cfg: NeighborConfig, pos, rad, live, count_only=False):
-    if cfg.split_radius is not None:
-        return _build_split(cfg, pos, rad, live, count_only)
+def _coarse_rows(cfg: NeighborConfig, pos, rad, rows, grid, count_only):
+    """The rows ``rows`` (a ``(C,)`` mask) scanned over every particle of their coarse
+    stencil on ``grid = (cell, order, start)``: the whole one-grid list, or the large rows
+    of a two-level one.  Returns the counts (``count_only``) or ``(idx, counts,
+    segment_overflow)`` as ``_map_rows`` gives them."""
     c = cfg.capacity
-    k = cfg.max_neighbors
-    cell, order, start, err = _cell_grid(cfg, pos, rad, live)
+    cell, order, start = grid
     # one (C, 4) table in sorted order: a single gather per candidate
     packed = jnp.concatenate([pos, rad[:, None]], axis=1)[order]
 
@@ -578,10 +573,10 @@ def _build_cell(cfg: NeighborConfig, pos, rad, live, count_only=False):
         s = jnp.minimum(s, c - 1)
         j = order[s]
         q = packed[s]
-        m = valid & live[i] & (j != i) & _pair_test(pos[i], q[:, :3], rad[i], q[:, 3], cfg.skin)
+        m = valid & rows[i] & (j != i) & _pair_test(pos[i], q[:, :3], rad[i], q[:, 3], cfg.skin)
         if cfg.half:
             m = m & _owns(i, j)
-        seg_over = live[i] & (total > cfg.cell_capacity)
+        seg_over = rows[i] & (total > cfg.cell_capacity)
         return s, m, seg_over
 
     def finish(out):
@@ -590,14 +585,21 @@ def _build_cell(cfg: NeighborConfig, pos, rad, live, count_only=False):
             return jnp.sum(m.astype(jnp.int32), axis=1)
         # compact the sorted positions, then look the partners up on the (B, K) result:
         # the (B, L) candidates are not materialised for the scatter
-        found, n = _compact(s, m, k, c)
+        found, n = _compact(s, m, cfg.max_neighbors, c)
         return jnp.where(found < c, pad_row(order)[found], c), n, seg_over
 
+    return _map_rows(cfg, row, finish, c, rows)
+
+
+def _build_cell(cfg: NeighborConfig, pos, rad, live, count_only=False):
+    if cfg.split_radius is not None:
+        return _build_split(cfg, pos, rad, live, count_only)
+    cell, order, start, err = _cell_grid(cfg, pos, rad, live)
+    out = _coarse_rows(cfg, pos, rad, live, (cell, order, start), count_only)
     if count_only:
-        return _map_rows(cfg, row, finish, c, live)
-    idx, counts, seg_over = _map_rows(cfg, row, finish, c, live)
-    err = err | jnp.where(jnp.any(seg_over), CELL_OVERFLOW, 0).astype(jnp.int32)
-    return idx, counts, err
+        return out
+    idx, counts, seg_over = out
+    return idx, counts, err | jnp.where(jnp.any(seg_over), CELL_OVERFLOW, 0).astype(jnp.int32)
 
 
 def _build_dense(cfg: NeighborConfig, pos, rad, live, count_only=False):
@@ -758,6 +760,16 @@ def _as_host(positions, radii, alive):
     return pos, rad, alv
 
 
+def _fit_cells(extent, a, max_cells):
+    """The grid shape covering ``extent`` (3,) with cubic cells of side ``a``, the cell
+    enlarged until the grid has at most ``max_cells`` cells: ``(shape, a)``."""
+    while True:
+        shape = np.maximum(1, np.ceil(np.asarray(extent, np.float64) / a - 1e-9)).astype(np.int64)
+        if int(np.prod(shape)) <= max_cells:
+            return shape, a
+        a *= 1.25 * (np.prod(shape) / max_cells) ** (1.0 / 3.0)
+
+
 def _grid(pos, rad, alv, skin, box_lower, box_upper, cell_size, max_radius, max_cells):
     """Choose the grid: returns (lower, shape, cell_size, reach, supported_span)."""
     rmax = float(np.max(rad[alv])) if np.any(alv) else 0.0
@@ -789,12 +801,9 @@ def _grid(pos, rad, alv, skin, box_lower, box_upper, cell_size, max_radius, max_
     else:
         lo = np.zeros(3)
         hi = np.full(3, a)
-    ext = np.maximum(hi - lo, a)
-    while True:
-        shape = np.maximum(1, np.ceil(ext / a - 1e-9)).astype(np.int64)
-        if int(np.prod(shape)) <= max_cells:
-            break
-        a *= 1.25 * (np.prod(shape) / max_cells) ** (1.0 / 3.0)
+    shape, a_fit = _fit_cells(np.maximum(hi - lo, a), a, max_cells)
+    if a_fit != a:  # cells enlarged to fit max_cells: fewer of them reach the span
+        a = a_fit
         reach = max(1, math.ceil(span_cells / a))
     supported = reach * a / (1.0 + _SPAN_MARGIN)
     return tuple(float(v) for v in lo), tuple(int(v) for v in shape), float(a), int(reach), float(supported)
@@ -823,18 +832,13 @@ def _max_split_segments(cfg: NeighborConfig, positions, radii, alive):
     return count(cfg, cell, start, large), count(fine, cell_f, start_f, small), count(cfg, cell, start_l, small)
 
 
-def _fine_grid(lower_shape_cell, split_radius, skin, max_cells):
-    """The fine grid of a two-level list over the coarse grid's box: ``(shape, cell,
-    supported_span)`` for pairs of particles of radius <= ``split_radius``."""
-    _, shape_c, a_c = lower_shape_cell
+def _fine_grid(shape_c, a_c, split_radius, skin, max_cells):
+    """The fine grid of a two-level list over the coarse grid's box (``shape_c`` cells of
+    side ``a_c``): ``(shape, cell, supported_span)`` for pairs of particles of radius <=
+    ``split_radius``."""
     span_cells = (2.0 * split_radius + skin) * (1.0 + 2.0 * _SPAN_MARGIN)
-    a = max(span_cells, 1e-30)
     ext = np.asarray(shape_c, np.float64) * a_c
-    while True:
-        shape = np.maximum(1, np.ceil(ext / a - 1e-9)).astype(np.int64)
-        if int(np.prod(shape)) <= max_cells:
-            break
-        a *= 1.25 * (np.prod(shape) / max_cells) ** (1.0 / 3.0)
+    shape, a = _fit_cells(ext, max(span_cells, 1e-30), max_cells)
     return tuple(int(v) for v in shape), float(a), float(a / (1.0 + _SPAN_MARGIN))
 
 
@@ -997,7 +1001,7 @@ def allocate(
     if method != "cell":
         split_radius = None
     if split_radius is not None:
-        fshape, fa, fsupported = _fine_grid((lo, shape, a), split_radius, skin, max_cells)
+        fshape, fa, fsupported = _fine_grid(shape, a, split_radius, skin, max_cells)
         base = dataclasses.replace(base, split_radius=split_radius, fine_cell_size=fa, fine_grid_shape=fshape,
                                    fine_supported_span=fsupported)
         segs = _max_split_segments(base, jpos, jrad, jalv)
