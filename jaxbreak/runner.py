@@ -507,10 +507,10 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
         state, pairs = new_state, new_pairs
         retried_nonfinite = False
         live_before, n_live = n_live, int(np.sum(np.asarray(state.alive)))
-        may_shrink, rerun = _may_cut_lists(scene, state, rerun), False
+        may_shrink, rerun = _may_cut_lists(scene, state, rerun, steps_left=n_steps - done - n, chunk=n), False
         if pairs is not None:
             seen = {k: max(v, int(getattr(pairs, k))) for k, v in seen.items() if getattr(pairs, k) is not None}
-            if may_shrink and shrinks < _MAX_SHRINKS and done + n < n_steps and n_live <= 1.01 * live_before:
+            if may_shrink and shrinks < _MAX_SHRINKS and n_live <= 1.01 * live_before:
                 # after a burst (fragments flying apart) every step pays for the burst's lists
                 # and size classes: those at most half used are cut (one compile for all); not
                 # while breakage still adds particles (the lists were sized for what follows)
@@ -608,14 +608,24 @@ def _class_needs(cfg, params, end_state, end_list, counted):
     return pair, tuple(max(s, p // 2) for s, p in zip(sat, pair))
 
 
-def _may_cut_lists(scene, state, rerun: bool) -> bool:
+#: a cut of the lists costs a compile (and the host's re-measurement), which a few chunks of
+#: a smaller step must pay back: no cut with fewer chunks than this left (an 8-particle
+#: shatter charge for 0.01 s (7 chunks) cut its lists with 4 and then 2 chunks left: two compiles
+#: of ~15 s each for chunks of ~2.3 s)
+_CUT_PAYBACK_CHUNKS = 5
+
+
+def _may_cut_lists(scene, state, rerun: bool, *, steps_left: int, chunk: int) -> bool:
     """Whether the pair lists and size classes may be cut after this chunk (they are cut
     only where at most half used, :func:`~jaxbreak.broadphase.contact_lists.shrink_if_slack`):
-    only lists a finished burst left too long.  Not those a re-run of this chunk (``rerun``)
-    just sized for what comes (a charge landing grows them, its impact follows), and in a
-    breakage scene not before anything broke (the burst is still ahead: a 40-particle charge
-    cut its lists right before its impact and then re-ran that chunk three times)."""
-    if rerun:
+    only lists a finished burst left too long, and only where the run has at least
+    ``_CUT_PAYBACK_CHUNKS`` chunks of ``chunk`` steps left (``steps_left``) to pay the cut's
+    compile back (a rule on step counts, not on wall times: the run stays reproducible).
+    Not those a re-run of this chunk (``rerun``) just sized for what comes (a charge landing
+    grows them, its impact follows), and in a breakage scene not before anything broke (the
+    burst is still ahead: a 40-particle charge cut its lists right before its impact and
+    then re-ran that chunk three times)."""
+    if rerun or steps_left < _CUT_PAYBACK_CHUNKS * chunk:
         return False
     return not (scene.effects.breakage and int(np.max(np.asarray(state.breakage_events))) == 0)
 

@@ -91,7 +91,7 @@ def _skin(scene) -> float:
 def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=None,
                    capacity_multiplier: float = 1.5, active_capacity="auto", wall_capacity="auto",
                    candidate_capacity="auto", cell_size=None, separation_cache: bool | None = None,
-                   mesh_capacity="auto") -> PairState:
+                   mesh_capacity="auto", at_least=None) -> PairState:
     """Host side: size and build the first neighbour list for ``state``.
 
     Args:
@@ -124,6 +124,8 @@ def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=No
         :mod:`jaxbreak.step.pairs`), so that a polyhedron pair is tested again only once the
         two bodies may have moved that far; None: where polyhedron pairs are tested by size
         class (the fast SAT of a scene of parents and fragments), which is where it is used.
+      at_least: a neighbour-list configuration whose ``K`` and cell capacities the measured
+        ones are raised to, where its grid is the same (``neighbors.reallocate``'s rule).
     """
     radius = np.asarray(_radii(params, state))
     lo, hi = (None, None) if scene.domain is None else scene.domain
@@ -133,7 +135,7 @@ def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=No
                        half=True, capacity_multiplier=capacity_multiplier, box_lower=lo, box_upper=hi,
                        max_radius=max(radii), cell_size=cell_size,
                        max_neighbors=max_neighbors, cell_capacity=cell_capacity,
-                       split_radius=split_radius_for(radii))
+                       split_radius=split_radius_for(radii), _grow_from=at_least)
     C, K = nbrs.idx.shape
     count = lambda: int(jnp.sum(_bounding_overlap(nbrs.idx, state.position, jnp.asarray(radius), state.alive)))
     n_real = int(jnp.sum(nbrs.idx < C))
@@ -287,11 +289,15 @@ def reallocate_pairs(scene, params, state, old: PairState, start: PairState | No
             wall = max(wall, ahead.wall_slots.shape[0])
         if mesh is not None:
             mesh = max(mesh, ahead.mesh_slots.shape[0])
+    # a dense list that grew into a cell list (more slots): no cell capacity to grow, so the
+    # start state's own measurement, raised to the end state's (fragments the start lacks:
+    # an 8-particle charge re-ran its burst chunk once more for its fine cells otherwise)
+    floor = ahead.nbrs.config if cells is None and ahead is not None and ahead.nbrs.config.method == "cell" else None
     if cells is not None and len(cells) == 1:
         cells = cells[0]
     new = allocate_pairs(scene, params, state, max_neighbors=k, cell_capacity=cells, active_capacity=active,
                          wall_capacity=wall, candidate_capacity=candidates, separation_cache=old.gap is not None,
-                         mesh_capacity=mesh)
+                         mesh_capacity=mesh, at_least=floor)
     if start is not None:
         spring, gap = move_history(start, new.nbrs.idx, new.candidates)
         new = dataclasses.replace(new, spring=spring, gap=gap, seen_key=start.seen_key)

@@ -774,7 +774,10 @@ def _grid(pos, rad, alv, skin, box_lower, box_upper, cell_size, max_radius, max_
     """Choose the grid: returns (lower, shape, cell_size, reach, supported_span)."""
     rmax = float(np.max(rad[alv])) if np.any(alv) else 0.0
     if max_radius is not None:
-        rmax = max(rmax, float(max_radius))
+        # in the radii's precision: a float32 radius of the largest shape rounds above or below
+        # its float64 value, and the grid must not change when that particle breaks (a new
+        # cell size is a new compile, and capacities measured on the old grid are not kept)
+        rmax = max(rmax, float(np.asarray(max_radius, rad.dtype)))
     span = 2.0 * rmax + skin
     # The grid resolves span * (1 + 2 margin); the traced check accepts spans up to
     # span * (1 + margin): one margin for rounding of the check, one for the cell hash.

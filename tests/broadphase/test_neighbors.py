@@ -423,3 +423,22 @@ def test_bad_input_raises():
     with pytest.raises(ValueError, match="alive"):
         nb.needs_rebuild(n, pos, alive.astype(np.int32))
 
+
+
+def test_the_grid_does_not_change_when_the_largest_particle_breaks():
+    """With ``max_radius`` the grid is set by the largest shape whether or not one is alive:
+    a float32 radius of it rounds off its float64 value, and a grid that moved by that
+    rounding when the parent broke was a new compile (and dropped the kept capacities)."""
+    R = 0.0115                                  # float32(R) != R
+    assert float(np.float32(R)) != R
+    rng = np.random.default_rng(0)
+    pos = rng.uniform(0, 0.2, (300, 3)).astype(np.float32)
+    rad = np.full(300, 0.003, np.float32)
+    rad[0] = R
+    alive = np.ones(300, bool)
+    grid = lambda alv: nb.allocate(pos, rad, alv, skin=0.001, method="cell", max_radius=R,
+                                   box_lower=(0, 0, 0), box_upper=(0.2, 0.2, 0.2)).config
+    broken = alive.copy()
+    broken[0] = False
+    a, b = grid(alive), grid(broken)
+    assert (a.cell_size, a.grid_shape, a.supported_span) == (b.cell_size, b.grid_shape, b.supported_span)

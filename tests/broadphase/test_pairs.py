@@ -124,8 +124,8 @@ def test_lists_shrink_once_after_a_burst_and_the_motion_is_unchanged():
     g = np.arange(3) * 0.06 - 0.06
     pos = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
     st = scene.make_state(capacity=27, position=pos, velocity=-pos * 30.0)
-    cut = simulate(scene, st, 4000, chunk_steps=500)
-    ref = simulate(scene, st, 4000, chunk_steps=500, active_capacity=None)
+    cut = simulate(scene, st, 6000, chunk_steps=500)   # cut with runner._CUT_PAYBACK_CHUNKS chunks left
+    ref = simulate(scene, st, 6000, chunk_steps=500, active_capacity=None)
     p = cut.pairs
     assert ref.pairs.active_slots is None
     # fewer slots than the run's most active pairs: only a cut can do that; the result
@@ -134,3 +134,41 @@ def test_lists_shrink_once_after_a_burst_and_the_motion_is_unchanged():
     assert p.candidates.shape[0] >= int(np.sum(np.asarray(p.nbrs.idx) < 27))
     np.testing.assert_allclose(np.asarray(cut.state.position), np.asarray(ref.state.position), atol=1e-12)
     np.testing.assert_allclose(np.asarray(cut.state.velocity), np.asarray(ref.state.velocity), atol=1e-9)
+
+
+def test_a_dense_list_grown_into_a_cell_list_is_sized_for_the_chunks_end():
+    """A breaking charge's first list is dense (few slots); when its slots grow past the dense
+    threshold, the re-allocated cell list is measured on the chunk's start (parents only) and
+    raised to what its end needs (the fragments' fine cells), so the re-run of that chunk
+    does not overflow its cells once more."""
+    import dataclasses
+
+    from jaxbreak.broadphase import neighbors as nb
+    from jaxbreak.broadphase.contact_lists import allocate_pairs, reallocate_pairs, resize_pairs
+
+    # a split grid (the small at most half the large) over a domain holding both states
+    scene = dataclasses.replace(pair_scene([sphere(0.02), sphere(0.005)], dt=1e-6), domain=((-0.1,) * 3, (0.5,) * 3))
+    params = scene.params()
+    big = np.stack(np.meshgrid(*[np.arange(2) * 0.1] * 3, indexing="ij"), -1).reshape(-1, 3)
+    g = np.arange(6) * 0.0051   # fragments nearly touching: their fine stencils hold up to 27
+    small = 0.3 + np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)[:200]
+
+    def state(capacity, n_big, n_small):
+        pos = np.concatenate([big, small])[:capacity]
+        sid = np.r_[np.zeros(8, int), np.ones(len(pos) - 8, int)]
+        alive = np.zeros(capacity, bool)
+        alive[:n_big], alive[8:8 + n_small] = True, True
+        st = scene.make_state(capacity=capacity, position=pos, shape_id=sid)
+        return st.replace(alive=jnp.asarray(alive))
+
+    old = allocate_pairs(scene, params, state(200, 8, 0))
+    assert old.nbrs.config.method == "dense"
+    old = resize_pairs(old, 300, 0)
+    old = dataclasses.replace(old, nbrs=dataclasses.replace(old.nbrs, error=jnp.asarray(nb.NEIGHBOR_OVERFLOW, jnp.int32)))
+    start, end = state(300, 8, 0), state(300, 4, 200)
+    new = reallocate_pairs(scene, params, start, old, end_state=end).nbrs
+    assert new.config.method == "cell" and new.config.split_radius is not None
+    on_end = lambda nbrs: int(nb.update(nbrs, end.position, params.shapes.radius[end.shape_id], end.alive).error)
+    assert not on_end(new) & nb.CELL_OVERFLOW, new.config.cell_capacities
+    # what the start alone gives would overflow there (the case this sizing is for)
+    assert on_end(allocate_pairs(scene, params, start).nbrs) & nb.CELL_OVERFLOW

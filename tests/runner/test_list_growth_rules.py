@@ -59,9 +59,20 @@ def test_no_class_growth_without_its_bits(bits):
 def test_lists_are_cut_only_after_a_burst_and_not_after_a_rerun():
     scene = lambda breakage: types.SimpleNamespace(effects=types.SimpleNamespace(breakage=breakage))
     state = lambda events: types.SimpleNamespace(breakage_events=np.asarray(events))
-    assert _may_cut_lists(scene(False), state(0), rerun=False)          # bulk flow: as before
-    assert not _may_cut_lists(scene(False), state(0), rerun=True)       # just sized for what comes
-    assert not _may_cut_lists(scene(True), state(0), rerun=False)       # the burst is still ahead
-    assert _may_cut_lists(scene(True), state(3), rerun=False)           # after it
-    assert _may_cut_lists(scene(True), state([0, 2]), rerun=False)      # replicates: any member broke
-    assert not _may_cut_lists(scene(True), state(5), rerun=True)
+    left = dict(steps_left=10 * 500, chunk=500)
+    assert _may_cut_lists(scene(False), state(0), rerun=False, **left)          # bulk flow: as before
+    assert not _may_cut_lists(scene(False), state(0), rerun=True, **left)       # just sized for what comes
+    assert not _may_cut_lists(scene(True), state(0), rerun=False, **left)       # the burst is still ahead
+    assert _may_cut_lists(scene(True), state(3), rerun=False, **left)           # after it
+    assert _may_cut_lists(scene(True), state([0, 2]), rerun=False, **left)      # replicates: any member broke
+    assert not _may_cut_lists(scene(True), state(5), rerun=True, **left)
+
+
+def test_lists_are_cut_only_with_chunks_left_to_pay_the_compile_back():
+    from jaxbreak.runner import _CUT_PAYBACK_CHUNKS as k
+
+    scene = types.SimpleNamespace(effects=types.SimpleNamespace(breakage=True))
+    state = types.SimpleNamespace(breakage_events=np.asarray(3))
+    assert _may_cut_lists(scene, state, rerun=False, steps_left=k * 867, chunk=867)
+    assert not _may_cut_lists(scene, state, rerun=False, steps_left=k * 867 - 1, chunk=867)
+    assert not _may_cut_lists(scene, state, rerun=False, steps_left=0, chunk=867)   # the last chunk
