@@ -151,7 +151,7 @@ def pareto(points):
     return keep
 
 
-def plot(rows, path):
+def plot(rows, path, *, title="impact25, 10 m/s: PSD error against wall time, same seeds"):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -169,7 +169,7 @@ def plot(rows, path):
     ax.set_xscale("log")
     ax.set_xlabel("wall time of the run [s] (compile excluded)")
     ax.set_ylabel("PSD error vs fine [mass fraction]\n(mean paired |diff|, bar: 95 % upper)")
-    ax.set_title("impact25, 10 m/s: PSD error against wall time, same seeds")
+    ax.set_title(title, fontsize=10)
     ax.legend(fontsize=8)
     fig.tight_layout()
     tmp = path + ".tmp.png"

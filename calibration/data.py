@@ -36,7 +36,6 @@ import numpy as np
 
 from jaxbreak.breakage.model import data_path
 from jaxbreak.core.size_classes import check_size_classes, size_class_bounds
-from jaxbreak.core.validation import positive_number
 
 __all__ = [
     "ENERGY_COLUMN",

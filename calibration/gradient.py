@@ -469,7 +469,6 @@ def sphere_stiffness_estimate(*, peak_force_N, restitution, mass_kg, velocity) -
     """Hooke stiffness ``k`` with ``F_peak = v sqrt(k m) g(zeta(e))`` (exact for a sphere,
     the analytic damped oscillator with a dashpot that may pull) [N/m]."""
     from jaxbreak.physics import laws
-    from jaxbreak.world import materials as mat
 
     zeta = float(laws.damping_ratio_from_restitution(np.float64(restitution)))
     g = laws.hooke_peak_force_factor(zeta)
@@ -587,7 +586,6 @@ def drop_problem(*, shape="sphere", diameter: float = 0.040, density: float = 14
             restitution >= MIN_RESOLVED_RESTITUTION) has ended.
     """
     from jaxbreak.physics import laws
-    from jaxbreak.world import materials as mat
     from jaxbreak.scenes.drop import DropOptions, drop_scene, particle_shape
     from jaxbreak.world.shapes import ShapeTemplate
 

@@ -35,7 +35,7 @@ from jaxbreak.physics.pair_geometry import centre_line_separated, facing_faces_s
 from jaxbreak.physics.meshes import mesh_reach
 from jaxbreak.physics.planes import plane_reach
 
-__all__ = ["PairState", "allocate_pairs", "reallocate_pairs", "overflowed", "broad_phase", "pair_entries",
+__all__ = ["PairState", "neighbor_skin", "allocate_pairs", "reallocate_pairs", "overflowed", "broad_phase", "pair_entries",
            "wall_capacity_for", "pair_capacity_for", "pair_capacities_for", "resize_pairs", "move_springs",
            "move_history", "candidate_pairs", "shrink_if_slack", "shrink_classes", "chunk_start",
            "peak_class_capacities"]
@@ -81,7 +81,9 @@ def _radii(params, state):
     return params.shapes.radius[state.shape_id]
 
 
-def _skin(scene) -> float:
+def neighbor_skin(scene) -> float:
+    """The Verlet skin [m] of a scene's neighbour list: ``scene.neighbor_skin``, or a fifth of
+    the largest bounding radius."""
     if scene.neighbor_skin is not None:
         return float(scene.neighbor_skin)
     # a fifth of the largest radius: rebuilds every ~0.1 r_max of motion, small K growth
@@ -130,12 +132,12 @@ def allocate_pairs(scene, params, state, *, max_neighbors=None, cell_capacity=No
     radius = np.asarray(_radii(params, state))
     lo, hi = (None, None) if scene.domain is None else scene.domain
     radii = [s.radius for s in scene.all_shapes]
-    skin = _skin(scene)
+    skin = neighbor_skin(scene)
     nbrs = nb.allocate(np.asarray(state.position), radius, np.asarray(state.alive), skin=skin,
                        half=True, capacity_multiplier=capacity_multiplier, box_lower=lo, box_upper=hi,
                        max_radius=max(radii), cell_size=cell_size,
                        max_neighbors=max_neighbors, cell_capacity=cell_capacity,
-                       split_radius=split_radius_for(radii), _grow_from=at_least)
+                       split_radius=split_radius_for(radii), at_least=at_least)
     C, K = nbrs.idx.shape
     count = lambda: int(jnp.sum(_bounding_overlap(nbrs.idx, state.position, jnp.asarray(radius), state.alive)))
     n_real = int(jnp.sum(nbrs.idx < C))

@@ -892,7 +892,7 @@ def allocate(
     row_chunk: Optional[int] = None,
     max_cells: int = 1 << 21,
     split_radius: Optional[float] = None,
-    _grow_from: Optional[NeighborConfig] = None,
+    at_least: Optional[NeighborConfig] = None,
 ) -> NeighborList:
     """Measure the static sizes on the host and build the first list (not jittable).
 
@@ -923,7 +923,12 @@ def allocate(
       row_chunk: rows processed per chunk (bounds the memory of the candidate arrays;
         default: automatic).
       max_cells: upper bound on the number of grid cells (the cell size grows if needed).
+      at_least: a :class:`NeighborConfig` (e.g. an overflowed list's) whose ``K`` and cell
+        capacities are floors for the measured ones: a re-allocation never shrinks a list
+        (the cell capacities only where the grid geometry is the same).  None: measure only.
     """
+    if at_least is not None and not isinstance(at_least, NeighborConfig):
+        raise ValueError(f"at_least must be a NeighborConfig or None, got {type(at_least).__name__}")
     pos, rad, alv = _as_host(positions, radii, alive)
     c = pos.shape[0]
     try:
@@ -1011,7 +1016,7 @@ def allocate(
         caps = [grow(int(x)) for x in segs] if forced_cells is None else list(forced_cells)
         if cell_capacity is not None:
             caps[0] = cell_capacity
-        prev = _grow_from
+        prev = at_least
         if (prev is not None and prev.split_radius == split_radius and prev.cell_size == a and prev.reach == reach
                 and prev.fine_cell_size == fa):
             caps = [max(x, y) for x, y in zip(caps, prev.cell_capacities)]
@@ -1033,7 +1038,7 @@ def allocate(
             if seg is None:
                 seg = _max_segment(base, jpos, jrad, jalv)
             cell_capacity = grow(int(seg))
-            prev = _grow_from
+            prev = at_least
             if (prev is not None and prev.method == "cell" and prev.cell_size == a
                     and prev.reach == reach):
                 cell_capacity = max(cell_capacity, prev.cell_capacity)
@@ -1050,8 +1055,8 @@ def allocate(
         if measured_count is None:
             measured_count = int(_max_count(base, jpos, jrad, jalv))
         max_neighbors = grow(measured_count)
-        if _grow_from is not None:
-            max_neighbors = max(max_neighbors, _grow_from.max_neighbors)
+        if at_least is not None:
+            max_neighbors = max(max_neighbors, at_least.max_neighbors)
     cfg = dataclasses.replace(base, max_neighbors=max_neighbors)
     empty = NeighborList(
         idx=jnp.full((c, max_neighbors), c, jnp.int32),
@@ -1080,4 +1085,4 @@ def reallocate(nbrs: NeighborList, positions, radii, alive, *,
         box_upper=cfg.box_upper, method=cfg.method, cell_size=cfg.requested_cell_size,
         max_radius=cfg.requested_max_radius, max_cells=cfg.max_cells, split_radius=cfg.split_radius,
     )
-    return allocate(positions, radii, alive, _grow_from=cfg, **common)
+    return allocate(positions, radii, alive, at_least=cfg, **common)

@@ -54,7 +54,9 @@ _BULK = {
                             None, None, _NOT_YET),
     "balanced": AccuracyPreset({"dt_scale": 1.0, "resolution": 8, "dtype": "float32", "exact_polyhedra": False},
                                None, None, _NOT_YET),
-    "fine": AccuracyPreset({"dt_scale": 0.5, "resolution": 12, "dtype": "float64", "exact_polyhedra": True},
+    # fine keeps the face-normal SAT: the exact SAT (~0.5 ms a pair) costs hours for a breaking
+    # charge, so a preset with it could not run its own scene (it stays an explicit option)
+    "fine": AccuracyPreset({"dt_scale": 0.5, "resolution": 12, "dtype": "float64", "exact_polyhedra": False},
                            0.0, 1.0, "the reference"),
 }
 

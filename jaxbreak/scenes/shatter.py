@@ -27,6 +27,7 @@ from jaxbreak.world.state import capacity_bucket
 from jaxbreak.runner import simulate, whole_chunks
 from jaxbreak.scenes.accuracy import preset_summary
 from jaxbreak.world.walls import plane
+from jaxbreak.broadphase.contact_lists import neighbor_skin
 from jaxbreak.scenes.impact25 import DEFAULT_CLASSES, auto_dt, frame_options, sinter_breakage
 
 __all__ = ["ShatterOptions", "shatter_scene", "charge_state", "run_shatter"]
@@ -58,6 +59,7 @@ class ShatterOptions:
     exact_polyhedra: bool | None = None   # None: the preset's (balanced: False, face-normal SAT)
     explosion_offset: float = 0.0     # [m]; negative: fragments start overlapping (§3.3)
     frame_every: float | None = None  # [s] a frame (result file, VTK) on this clock; None: one per chunk
+    neighbor_skin: float | None = None   # [m] Verlet skin of the neighbour list; None: 0.2 x the largest radius
 
     def __post_init__(self):
         from jaxbreak.scenes import accuracy
@@ -70,6 +72,9 @@ class ShatterOptions:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
+        if self.neighbor_skin is not None and not (isinstance(self.neighbor_skin, (int, float))
+                                                   and math.isfinite(self.neighbor_skin) and self.neighbor_skin > 0):
+            raise ValueError(f"neighbor_skin must be a positive number [m] or None, got {self.neighbor_skin!r}")
         for name in ("n_particles", "resolution", "levels", "delay", "chunk_steps"):
             v = getattr(self, name)
             if int(v) != v or v < 1:
@@ -88,6 +93,7 @@ def shatter_scene(opts: ShatterOptions):
     sinter = dataclasses.replace(mat.SINTER, density=opts.density)
     common = dict(materials=[sinter, mat.STEEL], interactions=mat.SHATTER_INTERACTIONS, walls=walls,
                   law="hooke", stiffness=opts.stiffness, dtype=opts.dtype, exact_polyhedra=opts.exact_polyhedra,
+                  neighbor_skin=opts.neighbor_skin,
                   domain=((-w - 0.05, -w - 0.05, -0.05), (w + 0.05, w + 0.05, top)))
     effects = Effects(gravity=True, walls=True, particle_contact=opts.particle_contact, friction=True,
                       rolling_friction=True, breakage=opts.breakage)
@@ -170,7 +176,7 @@ def run_shatter(opts: ShatterOptions, *, output: str | None = None, png: str | N
                "impact_velocity_m_s": v_impact, "specific_energy_J_per_kg": 0.5 * v_impact**2,
                "dt_s": scene.dt, "steps": n_steps, "duration_s": opts.duration,
                "dtype": opts.dtype, "breakage": opts.breakage, "particle_contact": opts.particle_contact,
-               "resolution": opts.resolution, **extra}
+               "resolution": opts.resolution, "neighbor_skin_m": neighbor_skin(scene), **extra}
     record = psd_record if opts.breakage else None
     kw = {"record": record} if record is not None else {}
     res = simulate(scene, state, n_steps, chunk_steps=chunk,

@@ -231,6 +231,14 @@ def test_overflow_sticky_and_reallocate(method):
     assert list_pairs(twin) == got
     # and both agree after later updates, back at the lattice
     assert list_pairs(nb.update(big, pos, rad, alive)) == list_pairs(nb.update(twin, pos, rad, alive))
+    # at_least: a list measured on the sparse lattice keeps the crowded list's sizes as
+    # floors (what a re-allocation does), and lists the same pairs
+    floored = nb.allocate(pos, rad, alive, skin=SKIN, **kw, at_least=big.config)
+    assert floored.max_neighbors == big.max_neighbors > nbrs.max_neighbors
+    assert floored.config.cell_capacity == max(big.config.cell_capacity, nbrs.config.cell_capacity)
+    assert list_pairs(floored) == list_pairs(nbrs)
+    with pytest.raises(ValueError, match="at_least"):
+        nb.allocate(pos, rad, alive, skin=SKIN, at_least=big)
 
 
 def test_forced_small_capacities_flag_overflow():

@@ -45,6 +45,19 @@ def test_shatter_settles_on_the_plate_without_energy_gain(dtype):
     assert int(res.records["n"].min()) == len(pos)
 
 
+def test_shatter_neighbour_skin_option_reaches_the_list():
+    from jaxbreak.broadphase.contact_lists import neighbor_skin
+
+    base = dict(n_particles=2, resolution=4, breakage=False)
+    default, _ = shatter_scene(ShatterOptions(**base))
+    assert neighbor_skin(default) == pytest.approx(0.2 * max(s.radius for s in default.all_shapes))
+    given, _ = shatter_scene(ShatterOptions(**base, neighbor_skin=0.003))
+    assert neighbor_skin(given) == 0.003
+    for bad in (0.0, -1e-3, float("nan"), "2mm"):
+        with pytest.raises(ValueError, match="neighbor_skin must be a positive number"):
+            ShatterOptions(**base, neighbor_skin=bad)
+
+
 def three_class_model(tmp_path):
     model = BreakageModel(size_classes=("25-40", "16-25", "10-16"), initial_class="25-40",
                           knots_J_per_kg=np.array([4.0, 20.0, 100.0]),
