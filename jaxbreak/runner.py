@@ -126,6 +126,49 @@ def clear_compiled() -> None:
     _compiled_chunk.cache_clear()
 
 
+#: Fraction of the kernel's memory-map limit past which the runner frees compiled code (a
+#: breaking charge's step compile takes ~5 % of the default limit: room for several more).
+MAP_FRACTION = 0.75
+
+
+def memory_maps() -> tuple[int, int] | None:
+    """``(mappings of this process, the kernel's vm.max_map_count)``; None off Linux."""
+    try:
+        with open("/proc/sys/vm/max_map_count") as fh:
+            limit = int(fh.read())
+        with open("/proc/self/maps", "rb") as fh:
+            used = sum(1 for _ in fh)
+    except (OSError, ValueError):
+        return None
+    return used, limit
+
+
+def release_code_near_map_limit(*, fraction: float | None = None) -> bool:
+    """Free every compiled program when this process nears its memory-map limit; True if it did.
+
+    XLA's CPU JIT maps each kernel's code and data on its own (~3 000 mappings for one step of
+    a breaking charge), and a process past the kernel's ``vm.max_map_count`` (65 530 by
+    default) fails its next compile ("LLVM compilation error: Cannot allocate memory") and
+    then segfaults: measured, a process that compiled ~18 such steps (a study's runs one after
+    the other).  jax keeps every program it compiled alive in its tracing caches, so dropping
+    the runner's own executables frees nothing; near the limit all caches are cleared
+    (``jax.clear_caches``) and programs compile again on demand (from the persistent XLA cache
+    where it is on).  Called before each chunk compile; ``fraction``: of the limit
+    (default :data:`MAP_FRACTION`)."""
+    maps = memory_maps()
+    if maps is None or maps[0] <= (MAP_FRACTION if fraction is None else fraction) * maps[1]:
+        return False
+    import gc
+
+    clear_compiled()
+    jax.clear_caches()
+    gc.collect()
+    after = memory_maps()
+    note(f"freed compiled programs: {maps[0]} memory mappings of the {maps[1]} allowed "
+         f"(vm.max_map_count), {after[0] if after else '?'} after")
+    return True
+
+
 _COMPILER_OPTIONS = contextvars.ContextVar("jaxbreak_compiler_options", default=None)
 
 
@@ -156,6 +199,7 @@ def _executable(cfg, n, record, batched, args, timings, compiler_options: dict |
            extra)
     exe = _EXECUTABLES.get(key)
     if exe is None:
+        release_code_near_map_limit()
         note(f"compiling the step ({args[1].capacity} slots{', replicates vmapped' if batched else ''}, "
              f"chunks of {n} steps) ...")
         t0 = time.perf_counter()
