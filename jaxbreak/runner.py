@@ -113,9 +113,9 @@ def run_steps(cfg: StepConfig, params: SceneParams, state: ParticleState, n_step
     return _compiled_chunk(cfg, int(n_steps), record)(params, state, pairs)
 
 
-#: compiled chunks by static settings and argument shapes, least recently used first; kept
-#: small: every executable holds JIT code pages, and a long session of many scenes would
-#: otherwise accumulate them
+#: compiled chunks by static settings and argument shapes, least recently used first.  Kept
+#: small, but dropping one frees no JIT code (jax's tracing caches keep every program alive):
+#: :func:`release_code_near_map_limit` frees them all when a process nears its map limit
 _EXECUTABLES: "collections.OrderedDict" = collections.OrderedDict()
 _MAX_EXECUTABLES = 12
 
