@@ -89,16 +89,17 @@ def run_rows(replicates, velocity, rows):
     return out
 
 
-def paired(row, ref):
-    """Mean paired PSD difference per class and its standard error (replicate by replicate)."""
+def paired(row, ref, *, z=1.96):
+    """Mean paired PSD difference per class and its standard error (replicate by replicate);
+    ``z``: the quantile of the 95 % bounds (1.96; Student's t for a few replicates)."""
     d = np.asarray(row["psd"]) - np.asarray(ref["psd"])                            # (R, J)
     r = len(d)
     mean = d.mean(0)
     se = d.std(0, ddof=1) / math.sqrt(r) if r > 1 else np.zeros_like(mean)
-    j = int(np.argmax(np.abs(mean) + 1.96 * se))
-    return {"psd_error": float(np.max(np.abs(mean))), "psd_error_upper95": float(np.max(np.abs(mean) + 1.96 * se)),
+    j = int(np.argmax(np.abs(mean) + z * se))
+    return {"psd_error": float(np.max(np.abs(mean))), "psd_error_upper95": float(np.max(np.abs(mean) + z * se)),
             "worst_class": row["classes"][j], "fines_diff": float(mean[-1]), "fines_diff_se": float(se[-1]),
-            "systematic": bool(np.any(np.abs(mean) > 1.96 * se + 1e-12)),
+            "systematic": bool(np.any(np.abs(mean) > z * se + 1e-12)),
             "unpaired_se_of_psd": float(np.max(np.asarray(ref["psd"]).std(0, ddof=1) / math.sqrt(r))) if r > 1 else 0.0}
 
 

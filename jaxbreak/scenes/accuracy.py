@@ -46,14 +46,18 @@ class AccuracyPreset:
 
 # The figures: benchmarks/bench_accuracy_study.py on the 2-core CPU sandbox (docs/benchmarks.md).
 _STUDY = "benchmarks/bench_accuracy_study.py: impact25, 10 m/s, 25 particles x 24 replicates, paired"
-_NOT_YET = "not measured yet (the study has no row for this scene)"
+_SHATTER_STUDY = ("benchmarks/bench_accuracy_shatter.py: the 8-particle shatter charge, 0.01 s, 5 seeds, paired "
+                  "(95 % upper bound with Student's t)")
 
-# shatter and chute: the same polyhedral bulk settings (one table serves both scenes)
+# shatter and chute: the same polyhedral bulk settings.  The small shatter charge (2026-12-18,
+# 5 seeds): balanced 0.025 (95 % upper 0.094; the reference's PSD at 4 of 5 seeds) at 0.25 of
+# fine's run time; draft (res 6) 0.125 (0.28) at 0.25 too: no faster than balanced on a
+# breaking charge, and its coarser parent moves the PSD (as resolution 6 did in impact25).
 _BULK = {
     "draft": AccuracyPreset({"dt_scale": 1.0, "resolution": 6, "dtype": "float32", "exact_polyhedra": False},
-                            None, None, _NOT_YET),
+                            0.28, 0.25, _SHATTER_STUDY),
     "balanced": AccuracyPreset({"dt_scale": 1.0, "resolution": 8, "dtype": "float32", "exact_polyhedra": False},
-                               None, None, _NOT_YET),
+                               0.094, 0.25, _SHATTER_STUDY),
     # fine keeps the face-normal SAT: the exact SAT (~0.5 ms a pair) costs hours for a breaking
     # charge, so a preset with it could not run its own scene (it stays an explicit option)
     "fine": AccuracyPreset({"dt_scale": 0.5, "resolution": 12, "dtype": "float64", "exact_polyhedra": False},
@@ -73,7 +77,10 @@ _TABLE = {
                                "the reference of " + _STUDY),
     },
     "shatter": _BULK,
-    "chute": _BULK,
+    # the chute has the same bulk settings; its own outcome was not studied (a chute run long
+    # enough for an outlet PSD takes hours): the shatter charge's figures, said so
+    "chute": {k: dataclasses.replace(v, basis=v.basis + "; measured on the shatter charge (the same bulk settings), "
+                                     "not on the chute") if k != "fine" else v for k, v in _BULK.items()},
     "drop": {   # a single drop has no PSD: its figures are the restitution/peak-force errors (bench_accuracy)
         "draft": AccuracyPreset({"steps_per_contact": 100, "dtype": "float32"}, None, None, "no PSD"),
         "balanced": AccuracyPreset({"steps_per_contact": 1000, "dtype": "float32"}, None, None, "no PSD"),
