@@ -68,13 +68,11 @@ class ShatterOptions:
         accuracy.apply(self, "shatter")
 
         _check_frame_every(self.frame_every)
-        for name in ("height", "duration", "diameter", "density", "stiffness", "plate_half_width"):
+        optional = ("neighbor_skin",) if self.neighbor_skin is not None else ()
+        for name in ("height", "duration", "diameter", "density", "stiffness", "plate_half_width") + optional:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
-        if self.neighbor_skin is not None and not (isinstance(self.neighbor_skin, (int, float))
-                                                   and math.isfinite(self.neighbor_skin) and self.neighbor_skin > 0):
-            raise ValueError(f"neighbor_skin must be a positive number [m] or None, got {self.neighbor_skin!r}")
         for name in ("n_particles", "resolution", "levels", "delay", "chunk_steps"):
             v = getattr(self, name)
             if int(v) != v or v < 1:
