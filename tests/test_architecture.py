@@ -21,7 +21,7 @@ LAYERS = [
     ["jaxbreak.observables"],
     ["jaxbreak.io"],
     ["jaxbreak.step"],
-    ["jaxbreak.runner"],
+    ["jaxbreak.runner", "jaxbreak.domains"],
     ["jaxbreak.scenes"],
     ["calibration.data"],
     ["calibration.force_law"],

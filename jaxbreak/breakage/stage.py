@@ -56,8 +56,12 @@ def _interp_rows(energy, knots, table):
     return lo * (1 - w) + hi * w
 
 
-def breakage_stage(cfg, params, state: ParticleState) -> ParticleState:
+def breakage_stage(cfg, params, state: ParticleState, breakable=None) -> ParticleState:
     """History update, peak detection, timer and replacement (see the module docstring).
+
+    ``breakable``: (C,) bool, the slots that may break this step (None: every alive
+    breakable particle); the domain decomposition (:mod:`jaxbreak.domains`) passes a
+    device's own particles: a ghost's compressive force misses its partners elsewhere.
 
     The cheap part (history, Eq. 5 peaks, timers) runs for every particle each step; the
     evaluation (Eq. 2, Eq. 6, interpolation, random draw) and the replacement run inside a
@@ -68,7 +72,7 @@ def breakage_stage(cfg, params, state: ParticleState) -> ParticleState:
     t: BreakageTables = params.breakage
     shapes = params.shapes
     cf = state.compressive_force
-    breakable = state.alive & shapes.breakable[state.shape_id]
+    breakable = state.alive & shapes.breakable[state.shape_id] & (True if breakable is None else breakable)
     cls = t.shape_class[state.shape_id]
     a = t.force_A * state.mass ** t.force_b                              # Eq. 2: maxCF = a v
     f_min = a * jnp.sqrt(2 * t.min_energy[cls])                          # minimum breakage force

@@ -42,6 +42,7 @@ class ErrorCode(enum.IntFlag):
     MESH_LIST_OVERFLOW = 65536  # mesh-list capacity exceeded (particles within reach of a mesh patch)
     RIM_OVERFLOW = 131072      # more polyhedra across a free rim of a rectangle than the rim fallback evaluates
     MESH_SAT_OVERFLOW = 262144  # more polyhedron-triangle pairs at patch boundaries than the mesh SAT list holds
+    HALO_OVERFLOW = 524288     # domain decomposition: a particle moved farther than the halo margin in a chunk
 
 
 _TEXT = {
@@ -67,6 +68,8 @@ _TEXT = {
                                  "holds",
     ErrorCode.RECORD_OVERFLOW: "a recorded particle had more pair contacts than contact_record's max_pairs "
                                "(raise max_pairs)",
+    ErrorCode.HALO_OVERFLOW: "a particle moved farther than the halo margin within a chunk (domain "
+                             "decomposition: re-run with a wider halo)",
 }
 
 #: Bits after which the run cannot continue (the runner raises).
@@ -81,7 +84,8 @@ LIST_OVERFLOW = (ErrorCode.NEIGHBOR_OVERFLOW | ErrorCode.CELL_OVERFLOW | ErrorCo
                  | ErrorCode.MESH_LIST_OVERFLOW)
 #: Bits the runner can clear by growing a static capacity and re-running the chunk.
 RETRYABLE = (LIST_OVERFLOW | ErrorCode.WALL_OVERFLOW | ErrorCode.SLOT_OVERFLOW | ErrorCode.PAIR_BUCKET_OVERFLOW
-             | ErrorCode.SAT_OVERFLOW | ErrorCode.RIM_OVERFLOW | ErrorCode.MESH_SAT_OVERFLOW)
+             | ErrorCode.SAT_OVERFLOW | ErrorCode.RIM_OVERFLOW | ErrorCode.MESH_SAT_OVERFLOW
+             | ErrorCode.HALO_OVERFLOW)
 #: Informational bits.
 WARNING = ErrorCode.OUTSIDE_GRID
 

@@ -48,10 +48,13 @@ def make_step(cfg, contacts: ContactSelection | None = None) -> Callable:
     ``contacts`` (static :class:`~jaxbreak.step.contacts.ContactSelection`): the step
     returns a fourth value, the selected particles' contacts of this step
     ``{"wall": {...}, "pair": {...}}`` (the kinds the scene has; fields in
-    :mod:`jaxbreak.step.contacts`), evaluated at the step's start (x_n, v_{n-1/2})."""
+    :mod:`jaxbreak.step.contacts`), evaluated at the step's start (x_n, v_{n-1/2}).
+
+    ``breakable`` (keyword, (C,) bool or None): the slots breakage may replace this step
+    (None: all; :func:`jaxbreak.breakage.stage.breakage_stage`)."""
     e = cfg.effects
 
-    def step(params, state, pairs=None):
+    def step(params, state, pairs=None, *, breakable=None):
         if params.walls is not None:   # moving walls at t_n (walls_at traces nothing without them)
             params = dataclasses.replace(params, walls=walls_at(params.walls, state.time))
         # each stage in a named scope: profiles (jax.profiler) and HLO op names say which stage
@@ -73,7 +76,7 @@ def make_step(cfg, contacts: ContactSelection | None = None) -> Callable:
             state = integrate_stage(cfg, state, forces)
         if e.breakage:
             with jax.named_scope("breakage"):
-                before, state = state, breakage_stage(cfg, params, state)
+                before, state = state, breakage_stage(cfg, params, state, breakable)
                 if e.impacts:
                     state = attribute_breakage(before, state)
         if e.outlet:
