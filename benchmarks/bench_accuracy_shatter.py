@@ -1,7 +1,7 @@
 """What accuracy costs in time on a breaking charge: the PSD of a small shatter test (issue 14)
 against the settings a bulk scene's presets change, paired at the same seeds.
 
-    python benchmarks/bench_accuracy_shatter.py                 # 6 seeds x 4 rows, ~2.5 h on 2 cores
+    python benchmarks/bench_accuracy_shatter.py                 # 5 seeds x 4 rows, ~1.5-2.5 h on 2 cores
     python benchmarks/bench_accuracy_shatter.py --seeds 2 --rows 2   # a smoke run
     python benchmarks/bench_accuracy_shatter.py --from-runs     # redraw from the runs file (no runs)
 
@@ -19,7 +19,8 @@ face-normal SAT).  The exact polyhedron SAT is not a row: at ~0.5 ms a pair it c
 for one breaking charge (docs/status.md).
 
 Seed-major: every seed runs every row before the next seed starts, so a run stopped early
-still has paired rows.  Each finished run is appended to the runs file (``--runs``, JSON),
+still has paired rows.  Each finished run is appended to the runs file (``--runs``, JSON;
+default ``docs/accuracy_shatter_runs.json``, committed with the results it gave),
 and a re-started study skips the runs it holds (same rows, same charge).  Each run is its own
 process (``--one ROW SEED``): one process that compiled ~18 breaking-charge steps crashed in
 XLA's CPU JIT ("LLVM compilation error: Cannot allocate memory", then a segfault); the
@@ -161,9 +162,11 @@ Picture: `docs/accuracy_shatter_error_time.png`; numbers: `docs/accuracy_shatter
 
 def main(argv=None):
     ap = argparse.ArgumentParser()
-    ap.add_argument("--seeds", type=int, default=6, help="seeds 0 .. N-1 (default 6)")
+    ap.add_argument("--seeds", type=int, default=5, help="seeds 0 .. N-1 (default 5)")
     ap.add_argument("--rows", type=int, default=len(ROWS), help="the first N rows of the study (default: all)")
-    ap.add_argument("--runs", default="accuracy_shatter_runs.json", help="the runs file (appended to, resumable)")
+    ap.add_argument("--runs", default=os.path.join(DOCS, "accuracy_shatter_runs.json"),
+                    help="the runs file (appended to, resumable; default docs/accuracy_shatter_runs.json, kept "
+                         "in the repository so that a later session can add seeds or rows)")
     ap.add_argument("--from-runs", action="store_true", help="only summarise the runs file")
     ap.add_argument("--one", nargs=2, type=int, metavar=("ROW", "SEED"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)

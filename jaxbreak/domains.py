@@ -68,9 +68,7 @@ from jaxbreak.broadphase.contact_lists import allocate_pairs, chunk_start, neigh
 from jaxbreak.broadphase.neighbors import OVERFLOW_BITS
 from jaxbreak.core.devices import batch_compiler_options, visible_devices
 from jaxbreak.core.errors import NONFINITE, WARNING, ErrorCode, describe_errors
-from jaxbreak.core.progress import note
-from jaxbreak.runner import (_EXECUTABLES, _MAX_EXECUTABLES, SimulationError, _class_needs, _grown_classes,
-                             release_code_near_map_limit)
+from jaxbreak.runner import SimulationError, cached_executable, grown_size_classes, size_class_needs
 from jaxbreak.step import make_step
 from jaxbreak.world.scene import Scene, SceneParams
 from jaxbreak.world.state import _DEAD, SLOT_FIELDS, ParticleState, capacity_bucket
@@ -142,6 +140,14 @@ def _parity_slots(gids: np.ndarray) -> np.ndarray:
     return gids[0] % 2 + np.concatenate([[0], np.cumsum(step)])
 
 
+def widest_axes(position, n: int) -> tuple:
+    """The ``n`` axes of the largest extents of ``position`` ((M, 3) [m], the alive
+    particles), largest first (ties: the lower axis)."""
+    p = np.asarray(position, np.float64)
+    extent = p.max(axis=0) - p.min(axis=0) if len(p) else np.zeros(3)
+    return tuple(int(a) for a in np.argsort(-extent, kind="stable")[:n])
+
+
 def decompose(position, alive, shape: tuple, halo: float, *, axes=None, capacity: int = 0,
               halo_capacity: int = 0) -> Decomposition:
     """Host: cut the particles into ``shape`` sub-domains and choose each device's ghosts.
@@ -162,8 +168,7 @@ def decompose(position, alive, shape: tuple, halo: float, *, axes=None, capacity
     gid = np.flatnonzero(alive)
     p = pos[gid]
     if axes is None:
-        extent = p.max(axis=0) - p.min(axis=0) if len(p) else np.zeros(3)
-        axes = tuple(int(a) for a in np.argsort(-extent, kind="stable")[:len(shape)])
+        axes = widest_axes(p, len(shape))
     lower = np.full((D, 3), -np.inf)
     upper = np.full((D, 3), np.inf)
     owner_of = np.zeros(len(gid), np.int64)
@@ -550,9 +555,7 @@ def simulate_domains(scene: Scene, state: ParticleState, n_steps: int, *, device
         n = int(min(chunk_steps, n_steps - done))
         if axes is None:   # chosen once (the largest extents at the start): a cut that changed
             #                axis between chunks would move half the particles to other devices
-            live = G["position"][:N][G["alive"][:N]]
-            extent = live.max(axis=0) - live.min(axis=0) if len(live) else np.zeros(3)
-            axes = tuple(int(a) for a in np.argsort(-extent, kind="stable")[:len(shape)])
+            axes = widest_axes(G["position"][:N][G["alive"][:N]], len(shape))
         dec = decompose(G["position"][:N], G["alive"][:N], shape, reach * (r_max + margin), axes=axes,
                         capacity=C, halo_capacity=H)
         C, H = dec.local.shape[1], dec.send.shape[2]
@@ -575,19 +578,9 @@ def simulate_domains(scene: Scene, state: ParticleState, n_steps: int, *, device
         key = ("domains", cfg, n, devs, tree, tuple((x.shape, str(x.dtype)) for x in leaves))
         # kept in the runner's cache of compiled chunks (a later call of the same scene and
         # sizes reuses its program; runner.clear_compiled frees it near the map limit)
-        exe = _EXECUTABLES.get(key)
-        if exe is None:
-            release_code_near_map_limit()
-            note(f"compiling the decomposed step ({D} sub-domains of {C} slots, chunks of {n} steps) ...")
-            t0 = time.perf_counter()
-            exe = _domain_chunk(cfg, n, devs).lower(*args).compile(batch_compiler_options())
-            timings["compile_s"] += time.perf_counter() - t0
-            timings["compiles"] += 1
-            while len(_EXECUTABLES) >= _MAX_EXECUTABLES:
-                _EXECUTABLES.popitem(last=False)
-            _EXECUTABLES[key] = exe
-        else:
-            _EXECUTABLES.move_to_end(key)
+        exe = cached_executable(key, lambda: _domain_chunk(cfg, n, devs).lower(*args).compile(batch_compiler_options()),
+                                timings, f"compiling the decomposed step ({D} sub-domains of {C} slots, chunks of "
+                                         f"{n} steps) ...")
         t0 = time.perf_counter()
         out_state, out_pairs, out_owned, out_born = jax.block_until_ready(exe(*args))
         timings["run_s"] += time.perf_counter() - t0
@@ -628,9 +621,9 @@ def simulate_domains(scene: Scene, state: ParticleState, n_steps: int, *, device
                 grew = True
         if bits & (ErrorCode.PAIR_BUCKET_OVERFLOW | ErrorCode.SAT_OVERFLOW) and cfg.pair_buckets is not None:
             def needs():
-                per = [_class_needs(cfg, params, s, p, p) for s, p in zip(ends(), end_pairs())]
+                per = [size_class_needs(cfg, params, s, p, p) for s, p in zip(ends(), end_pairs())]
                 return tuple(tuple(map(max, zip(*[c[k] for c in per]))) for k in (0, 1))
-            cfg = _grown_classes(cfg, bits, needs) or cfg
+            cfg = grown_size_classes(cfg, bits, needs) or cfg
             grew = True
         if bits & ErrorCode.SLOT_OVERFLOW:
             # a device's free slots ran out for fragments: more local slots

@@ -197,23 +197,34 @@ def _executable(cfg, n, record, batched, args, timings, compiler_options: dict |
     extra = tuple(sorted((compiler_options or {}).items()))
     key = (cfg, n, record, batched, tree, tuple((x.shape, str(x.dtype), getattr(x, "sharding", None)) for x in leaves),
            extra)
+    what = (f"compiling the step ({args[1].capacity} slots{', replicates vmapped' if batched else ''}, "
+            f"chunks of {n} steps) ...")
+    options = batch_compiler_options() if batched else None   # member results independent of R
+    if compiler_options:
+        options = {**(options or {}), **compiler_options}
+    return cached_executable(key, lambda: _compiled_chunk(cfg, n, record, batched).lower(*args).compile(options),
+                             timings, what)
+
+
+def cached_executable(key, build: Callable, timings: dict, what: str):
+    """The compiled program under ``key`` in the runner's cache (least recently used dropped
+    past :data:`_MAX_EXECUTABLES`), else ``build()`` (lower and compile): announced by ``what``, timed into
+    ``timings["compile_s"]`` and counted in ``timings["compiles"]``, after
+    :func:`release_code_near_map_limit`.  Shared by the runner's chunks and the domain
+    decomposition's (:mod:`jaxbreak.domains`), so one process keeps one bounded cache."""
     exe = _EXECUTABLES.get(key)
-    if exe is None:
-        release_code_near_map_limit()
-        note(f"compiling the step ({args[1].capacity} slots{', replicates vmapped' if batched else ''}, "
-             f"chunks of {n} steps) ...")
-        t0 = time.perf_counter()
-        options = batch_compiler_options() if batched else None   # member results independent of R
-        if compiler_options:
-            options = {**(options or {}), **compiler_options}
-        exe = _compiled_chunk(cfg, n, record, batched).lower(*args).compile(options)
-        timings["compile_s"] = timings.get("compile_s", 0.0) + time.perf_counter() - t0
-        timings["compiles"] = timings.get("compiles", 0) + 1
-        while len(_EXECUTABLES) >= _MAX_EXECUTABLES:
-            _EXECUTABLES.popitem(last=False)
-        _EXECUTABLES[key] = exe
-    else:
+    if exe is not None:
         _EXECUTABLES.move_to_end(key)
+        return exe
+    release_code_near_map_limit()
+    note(what)
+    t0 = time.perf_counter()
+    exe = build()
+    timings["compile_s"] = timings.get("compile_s", 0.0) + time.perf_counter() - t0
+    timings["compiles"] = timings.get("compiles", 0) + 1
+    while len(_EXECUTABLES) >= _MAX_EXECUTABLES:
+        _EXECUTABLES.popitem(last=False)
+    _EXECUTABLES[key] = exe
     return exe
 
 
@@ -506,7 +517,7 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
                 # than its list held: twice as long
                 cfg = dataclasses.replace(cfg, **{field: 2 * getattr(cfg, field)})
                 grew = True
-        classes = _grown_classes(cfg, new_bits, lambda: _class_needs(cfg, params, new_state, new_pairs, new_pairs))
+        classes = grown_size_classes(cfg, new_bits, lambda: size_class_needs(cfg, params, new_state, new_pairs, new_pairs))
         if classes is not None:
             cfg, grew = classes, True
         if pairs is not None and bool(overflowed(new_pairs)):
@@ -516,7 +527,7 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
             if end_list is not None and cfg.pair_capacity is not None:
                 # the truncated list hid what the pair classes need too: measured on the
                 # complete list at the chunk's end, so that one re-run is enough
-                est = _class_needs(cfg, params, new_state, end_list, new_pairs)
+                est = size_class_needs(cfg, params, new_state, end_list, new_pairs)
                 at_least = lambda old, e: None if old is None else tuple(max(a, b) for a, b in zip(old, e))
                 cfg = dataclasses.replace(cfg, pair_capacity=at_least(cfg.pair_capacity, est[0]),
                                           sat_capacity=at_least(cfg.sat_capacity, est[1]))
@@ -637,7 +648,7 @@ def _grown_capacity(old, estimate):
     return tuple(2 * o for o in old) if new == old else new
 
 
-def _class_needs(cfg, params, end_state, end_list, counted):
+def size_class_needs(cfg, params, end_state, end_list, counted):
     """(pair_capacity, sat_capacity) after a size class overflowed: 1.5 x what the chunk's end
     needs (``end_list``) and 1.5 x the most the step counted in one step of the chunk
     (``counted.max_class``: a burst's fragments have flown apart by the chunk's end, and
@@ -674,9 +685,9 @@ def _may_cut_lists(scene, state, rerun: bool, *, steps_left: int, chunk: int) ->
     return not (scene.effects.breakage and int(np.max(np.asarray(state.breakage_events))) == 0)
 
 
-def _grown_classes(cfg, bits: int, needs: Callable):
+def grown_size_classes(cfg, bits: int, needs: Callable):
     """``cfg`` with the polyhedron size-class lists grown after a chunk whose error ``bits``
-    say one overflowed, else None.  ``needs()`` -> (pair, sat) capacities (:func:`_class_needs`).
+    say one overflowed, else None.  ``needs()`` -> (pair, sat) capacities (:func:`size_class_needs`).
 
     A class list (candidates; those the facing faces leave) too short: every class sized for
     1.5 x the chunk's end and its peak step (fragments keep appearing; a re-run costs a compile

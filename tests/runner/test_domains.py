@@ -18,7 +18,7 @@ import sys
 import numpy as np
 import pytest
 
-from jaxbreak.domains import _parity_slots, decompose
+from jaxbreak.domains import _parity_slots, decompose, widest_axes
 
 HERE = pathlib.Path(__file__).resolve().parent
 
@@ -135,6 +135,15 @@ def test_decompose_owns_each_particle_once_and_ghosts_exactly_the_halo(shape):
         ghosts = np.flatnonzero((dec.local[e] < N) & ~dec.owned[e])
         got = dec.recv[e][dec.recv[e] < C]
         np.testing.assert_array_equal(np.sort(got), ghosts)
+
+
+def test_default_axes_are_the_widest_extents():
+    pos, alive = _bed()                    # extents about 2 : 1 : 0.5 in x : y : z
+    assert widest_axes(pos[alive], 2) == (0, 1) and widest_axes(pos[alive][:, ::-1], 1) == (2,)
+    for shape in [(3,), (2, 2)]:           # decompose's default cuts those axes
+        dec, named = decompose(pos, alive, shape, 0.1), decompose(pos, alive, shape, 0.1, axes=(0, 1)[:len(shape)])
+        np.testing.assert_array_equal(dec.owner, named.owner)
+        np.testing.assert_array_equal(dec.lower, named.lower)
 
 
 def test_parity_slots():

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from jaxbreak.core.errors import ErrorCode
-from jaxbreak.runner import _grown_classes, _may_cut_lists
+from jaxbreak.runner import grown_size_classes, _may_cut_lists
 
 
 @dataclasses.dataclass(frozen=True)
@@ -25,23 +25,23 @@ def _needs(pair, sat, calls):
 def test_a_class_overflow_grows_its_full_sat_list_in_the_same_rerun():
     calls = []
     cfg = _Cfg((8, 8, 8, 8), (8, 8, 8, 8))
-    new = _grown_classes(cfg, int(ErrorCode.PAIR_BUCKET_OVERFLOW), _needs((8, 8, 56, 10), (4, 4, 48, 10), calls))
+    new = grown_size_classes(cfg, int(ErrorCode.PAIR_BUCKET_OVERFLOW), _needs((8, 8, 56, 10), (4, 4, 48, 10), calls))
     assert new.pair_capacity == (8, 8, 56, 10)
     # the full-SAT lists: the measured need where larger, never shorter than before (the
     # class list hid their count; without this the re-run overflowed them next)
     assert new.sat_capacity == (8, 8, 48, 10)
     assert len(calls) == 1
     # a need no larger than the list that overflowed doubles it (the count was truncated)
-    same = _grown_classes(cfg, int(ErrorCode.PAIR_BUCKET_OVERFLOW), _needs((8, 8, 8, 8), (4, 4, 4, 4), []))
+    same = grown_size_classes(cfg, int(ErrorCode.PAIR_BUCKET_OVERFLOW), _needs((8, 8, 8, 8), (4, 4, 4, 4), []))
     assert same.pair_capacity == (16, 16, 16, 16) and same.sat_capacity == (8, 8, 8, 8)
 
 
 def test_a_full_sat_overflow_grows_that_list_only():
     cfg = _Cfg((8, 8, 56, 10), (8, 8, 48, 10))
-    new = _grown_classes(cfg, int(ErrorCode.SAT_OVERFLOW), _needs((8, 8, 56, 32), (8, 8, 48, 32), []))
+    new = grown_size_classes(cfg, int(ErrorCode.SAT_OVERFLOW), _needs((8, 8, 56, 32), (8, 8, 48, 32), []))
     assert new.pair_capacity == cfg.pair_capacity
     assert new.sat_capacity == (8, 8, 48, 32)
-    both = _grown_classes(cfg, int(ErrorCode.SAT_OVERFLOW | ErrorCode.PAIR_BUCKET_OVERFLOW),
+    both = grown_size_classes(cfg, int(ErrorCode.SAT_OVERFLOW | ErrorCode.PAIR_BUCKET_OVERFLOW),
                           _needs((8, 8, 56, 32), (8, 8, 48, 32), []))
     assert both.pair_capacity == (8, 8, 56, 32) and both.sat_capacity == (8, 8, 48, 32)
 
@@ -50,9 +50,9 @@ def test_a_full_sat_overflow_grows_that_list_only():
 def test_no_class_growth_without_its_bits(bits):
     calls = []
     cfg = _Cfg((8,), None) if bits == int(ErrorCode.SAT_OVERFLOW) else _Cfg((8,), (8,))
-    assert _grown_classes(cfg, bits, _needs((9,), (9,), calls)) is None
+    assert grown_size_classes(cfg, bits, _needs((9,), (9,), calls)) is None
     assert calls == []          # nothing measured either
-    no_sat = _grown_classes(_Cfg((8,), None), int(ErrorCode.PAIR_BUCKET_OVERFLOW), _needs((20,), (20,), []))
+    no_sat = grown_size_classes(_Cfg((8,), None), int(ErrorCode.PAIR_BUCKET_OVERFLOW), _needs((20,), (20,), []))
     assert no_sat.pair_capacity == (20,) and no_sat.sat_capacity is None
 
 
