@@ -11,7 +11,7 @@ as many particles).  Device ``d`` holds, in a fixed-capacity state of its own:
 
 Every step each device runs the ordinary step (:func:`jaxbreak.step.make_step`: walls,
 neighbour list, pairs, integration) on its owned particles and ghosts, then the ghosts are
-refreshed from their owners (one ``all_to_all`` of the halo particles' slot fields, through
+refreshed from their owners (one ``all_to_all`` of the halo particles' kinematics, through
 fixed-capacity send/receive tables).  An owned particle's result is exact: every particle
 that can touch it within the chunk is present (it started within 2 r_max + 2 delta of it),
 with its owner's state; a ghost's own result (it misses its partners outside the halo) is
@@ -344,6 +344,15 @@ def _allocate_all(scene, params, states, floors: dict):
     return build(sizes), sizes
 
 
+#: The slot fields a ghost takes from its owner every step: those that enter an owned
+#: particle's contact forces and change within a chunk.  The rest are the owner's at the
+#: chunk's start and cannot change there for a ghost: mass, inertia, shape, material, alive,
+#: level and key change only when a particle breaks, and a ghost's break ends the chunk on
+#: every device (``stop``); its history (CF, maxCF, timer) and wall springs act only on the
+#: ghost itself, whose motion the next refresh overwrites, and it never breaks here.
+GHOST_FIELDS = ("position", "velocity", "orientation", "angular_velocity")
+
+
 @functools.lru_cache(maxsize=16)
 def _domain_chunk(cfg, n: int, devices: tuple):
     """The jitted chunk: ``n`` steps of every sub-domain, ghosts refreshed after each."""
@@ -352,12 +361,12 @@ def _domain_chunk(cfg, n: int, devices: tuple):
     D = len(devices)
 
     def refresh(state, send, recv):
-        """Ghosts take their owners' slot fields: every field packed into one buffer per
-        dtype (floats, and integers with the masks and keys bit-cast), one all_to_all each
+        """Ghosts take their owners' :data:`GHOST_FIELDS`, packed into one buffer per dtype
+        (integers and masks bit-cast, should a field of theirs join), one all_to_all each
         (a collective costs more than its bytes on CPU devices)."""
         flat_send, flat_recv = send.reshape(-1), recv.reshape(-1)
         groups: dict = {}
-        for name in SLOT_FIELDS:
+        for name in GHOST_FIELDS:
             x = getattr(state, name)
             if x.dtype == jnp.bool_:
                 x = x.astype(jnp.int32)
