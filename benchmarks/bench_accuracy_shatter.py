@@ -145,7 +145,8 @@ row (paired), the same error measure as the impact25 table but with Student's t 
 face-normal SAT (the exact SAT costs hours for a breaking charge).  Run s: the compiled runs summed over the seeds
 (compile excluded); cost vs fine: the median over the seeds of the run time over the reference's at the same
 seed (the rows of a seed run one after the other; this machine's speed drifts over an hour); compile s summed
-likewise (the command line's persistent XLA cache on: a list size compiles once).  One
+likewise (the command line's persistent XLA cache on: a list size compiles once, so compile s depends on what
+the cache already held; a re-run seed compiles little).  The runs, one record each: `docs/accuracy_shatter_runs.json`.  One
 particle of the {n_mass} is 1/{n_mass} = {1 / n_mass:.3f} of the mass: the PSD of one charge moves in steps of
 whole fragments, and the charge is chaotic (its particles touch), so pairing removes less of the statistical
 part than in impact25.  dt and steps: the first seed's (the automatic step follows the lightest fragment of the

@@ -163,8 +163,8 @@ def plot(rows, path, *, title="impact25, 10 m/s: PSD error against wall time, sa
     for i, (r, (t, e)) in enumerate(zip(rows, pts)):
         ax.errorbar(t, r["psd_error"], yerr=[[0], [e - r["psd_error"]]], fmt="s" if i == 0 else "o",
                     color="C3" if i in front else "C0", capsize=3)
-        ax.annotate(r["label"], (t, r["psd_error"]), textcoords="offset points", xytext=(4, 6 + 9 * (i % 3)),
-                    fontsize=7, rotation=25)
+        ax.annotate(r["label"], (t, r["psd_error"]), textcoords="offset points", xytext=(4, 6 + 9 * (i % 3) if i % 2 == 0 else -14),
+                    fontsize=7, rotation=25)   # odd rows' labels below: neighbours at one time apart
     f = sorted((pts[i] for i in front))
     ax.plot([p[0] for p in f], [p[1] for p in f], "--", color="C3", lw=1, label="Pareto front (95 % upper bound)")
     ax.set_xscale("log")

@@ -49,15 +49,17 @@ _STUDY = "benchmarks/bench_accuracy_study.py: impact25, 10 m/s, 25 particles x 2
 _SHATTER_STUDY = ("benchmarks/bench_accuracy_shatter.py: the 8-particle shatter charge, 0.01 s, 5 seeds, paired "
                   "(95 % upper bound with Student's t)")
 
-# shatter and chute: the same polyhedral bulk settings.  The small shatter charge (2026-12-18,
-# 5 seeds): balanced 0.025 (95 % upper 0.094; the reference's PSD at 4 of 5 seeds) at 0.25 of
-# fine's run time; draft (res 6) 0.125 (0.28) at 0.25 too: no faster than balanced on a
-# breaking charge, and its coarser parent moves the PSD (as resolution 6 did in impact25).
+# shatter and chute: the same polyhedral bulk settings.  The small shatter charge (5 seeds;
+# run 2026-12-18, re-run 2026-12-25 with the same PSDs bit for bit, the second run's times):
+# balanced 0.025 (95 % upper 0.094; the reference's PSD at 4 of 5 seeds) at 0.31 of fine's
+# run time (median over the seeds; 0.18-0.75); draft (res 6) 0.125 (0.28) at 0.20: a little
+# faster, but its coarser parent moves the PSD (as resolution 6 did in impact25).  A neighbour
+# skin twice the default gives balanced's PSD at every seed (0.27 of fine: no setting to fix).
 _BULK = {
     "draft": AccuracyPreset({"dt_scale": 1.0, "resolution": 6, "dtype": "float32", "exact_polyhedra": False},
-                            0.28, 0.25, _SHATTER_STUDY),
+                            0.28, 0.20, _SHATTER_STUDY),
     "balanced": AccuracyPreset({"dt_scale": 1.0, "resolution": 8, "dtype": "float32", "exact_polyhedra": False},
-                               0.094, 0.25, _SHATTER_STUDY),
+                               0.094, 0.31, _SHATTER_STUDY),
     # fine keeps the face-normal SAT: the exact SAT (~0.5 ms a pair) costs hours for a breaking
     # charge, so a preset with it could not run its own scene (it stays an explicit option)
     "fine": AccuracyPreset({"dt_scale": 0.5, "resolution": 12, "dtype": "float64", "exact_polyhedra": False},
