@@ -64,11 +64,12 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from jaxbreak.broadphase.contact_lists import allocate_pairs, chunk_start, neighbor_skin, pair_capacities_for
+from jaxbreak.broadphase.contact_lists import (allocate_pairs, chunk_start, larger_sizes, list_sizes, neighbor_skin,
+                                               pair_capacities_for)
 from jaxbreak.broadphase.neighbors import OVERFLOW_BITS
 from jaxbreak.core.devices import batch_compiler_options, visible_devices
 from jaxbreak.core.errors import NONFINITE, WARNING, ErrorCode, describe_errors
-from jaxbreak.runner import SimulationError, cached_executable, grown_size_classes, size_class_needs
+from jaxbreak.runner import SimulationError, cached_executable, grown_step_config, size_class_needs
 from jaxbreak.step import make_step
 from jaxbreak.world.scene import Scene, SceneParams
 from jaxbreak.world.state import _DEAD, SLOT_FIELDS, ParticleState, capacity_bucket
@@ -295,28 +296,6 @@ def _pair_keys(pairs, gid_of_slot, n_global: int):
     return keys, row
 
 
-_LIST_FIELDS = ("max_neighbors", "cell_capacity", "active_capacity", "candidate_capacity", "wall_capacity",
-                "mesh_capacity")
-
-
-def _sizes_of(p) -> dict:
-    cfg = p.nbrs.config
-    return {"max_neighbors": cfg.max_neighbors,
-            "cell_capacity": cfg.cell_capacities if cfg.method == "cell" else None,
-            "active_capacity": None if p.active_slots is None else p.active_slots.shape[0],
-            "candidate_capacity": p.candidates.shape[0],
-            "wall_capacity": None if p.wall_slots is None else p.wall_slots.shape[0],
-            "mesh_capacity": None if p.mesh_slots is None else p.mesh_slots.shape[0]}
-
-
-def _larger(a, b):
-    if a is None or b is None:
-        return a if b is None else b
-    if isinstance(a, tuple):
-        return tuple(max(x, y) for x, y in zip(a, b)) if len(a) == len(b) else a
-    return max(a, b)
-
-
 def _allocate_all(scene, params, states, floors: dict):
     """One pair state per device, all of the same sizes (one program): ``floors`` (the sizes
     the run has used so far), or where none are given yet or a list built on them is already
@@ -336,8 +315,7 @@ def _allocate_all(scene, params, states, floors: dict):
             return pairs, floors
     sizes = dict(floors)
     for s in states:
-        measured = _sizes_of(allocate_pairs(scene, params, s, separation_cache=False))
-        sizes = {k: _larger(sizes.get(k), measured[k]) for k in _LIST_FIELDS}
+        sizes = larger_sizes(sizes, list_sizes(allocate_pairs(scene, params, s, separation_cache=False)))
     # in size buckets, kept by the next chunks: a few programs per run, not one a chunk
     sizes = {k: None if v is None else tuple(map(bucket, v)) if isinstance(v, tuple) else bucket(v)
              for k, v in sizes.items()}
@@ -361,35 +339,21 @@ def _domain_chunk(cfg, n: int, devices: tuple):
     D = len(devices)
 
     def refresh(state, send, recv):
-        """Ghosts take their owners' :data:`GHOST_FIELDS`, packed into one buffer per dtype
-        (integers and masks bit-cast, should a field of theirs join), one all_to_all each
-        (a collective costs more than its bytes on CPU devices)."""
-        flat_send, flat_recv = send.reshape(-1), recv.reshape(-1)
-        groups: dict = {}
-        for name in GHOST_FIELDS:
-            x = getattr(state, name)
-            if x.dtype == jnp.bool_:
-                x = x.astype(jnp.int32)
-            elif x.dtype == jnp.uint32:
-                x = jax.lax.bitcast_convert_type(x, jnp.int32)
-            groups.setdefault(str(x.dtype), []).append((name, x.reshape(x.shape[0], -1)))
-        out = {}
-        for members in groups.values():
-            packed = jnp.concatenate([x for _, x in members], axis=1)           # (C, width)
-            buf = jnp.take(packed, flat_send, axis=0, mode="fill", fill_value=0).reshape(D, -1, packed.shape[1])
-            got = jax.lax.all_to_all(buf, SPACE_AXIS, 0, 0, tiled=True).reshape(-1, packed.shape[1])
-            packed = packed.at[flat_recv].set(got, mode="drop")
-            col = 0
-            for name, x in members:
-                ref = getattr(state, name)
-                part = packed[:, col:col + x.shape[1]].reshape(ref.shape)
-                col += x.shape[1]
-                if ref.dtype == jnp.bool_:
-                    part = part != 0
-                elif ref.dtype == jnp.uint32:
-                    part = jax.lax.bitcast_convert_type(part, jnp.uint32)
-                out[name] = part
-        return state.replace(**out)
+        """Ghosts take their owners' :data:`GHOST_FIELDS` (all of the state's float dtype),
+        packed into one (C, 13) buffer: one all_to_all a step (a collective costs more than
+        its bytes on CPU devices)."""
+        fields = [getattr(state, name) for name in GHOST_FIELDS]
+        if len({x.dtype for x in fields}) != 1:
+            raise TypeError(f"internal: the ghost fields {GHOST_FIELDS} must share one dtype, got "
+                            f"{[str(x.dtype) for x in fields]}")
+        widths = [math.prod(x.shape[1:]) for x in fields]
+        packed = jnp.concatenate([x.reshape(x.shape[0], -1) for x in fields], axis=1)     # (C, 13)
+        buf = jnp.take(packed, send.reshape(-1), axis=0, mode="fill", fill_value=0).reshape(D, -1, packed.shape[1])
+        got = jax.lax.all_to_all(buf, SPACE_AXIS, 0, 0, tiled=True).reshape(-1, packed.shape[1])
+        packed = packed.at[recv.reshape(-1)].set(got, mode="drop")
+        cols = np.cumsum([0] + widths)
+        return state.replace(**{name: packed[:, a:b].reshape(x.shape)
+                                for name, x, a, b in zip(GHOST_FIELDS, fields, cols[:-1], cols[1:])})
 
     def local(params, state, pairs, send, recv, owned, sent, margin):
         state, pairs, send, recv, owned, sent = jax.tree_util.tree_map(lambda x: x[0],
@@ -617,23 +581,17 @@ def simulate_domains(scene: Scene, state: ParticleState, n_steps: int, *, device
             grown = {k: (tuple(2 * c for c in v) if isinstance(v, tuple) else 2 * v) if v is not None else None
                      for k, v in floors.items()}
             for s in ends():
-                measured = _sizes_of(allocate_pairs(grid_scene(), params, s, separation_cache=False))
-                grown = {k: _larger(grown[k], measured[k]) for k in _LIST_FIELDS}
+                grown = larger_sizes(grown, list_sizes(allocate_pairs(grid_scene(), params, s, separation_cache=False)))
             floors = grown
             list_reruns += 1
             continue
-        grew = False
-        for bit, field in ((ErrorCode.RIM_OVERFLOW, "rim_capacity"), (ErrorCode.MESH_SAT_OVERFLOW,
-                                                                      "mesh_sat_capacity")):
-            if bits & bit and getattr(cfg, field) is not None:
-                cfg = dataclasses.replace(cfg, **{field: 2 * getattr(cfg, field)})
-                grew = True
-        if bits & (ErrorCode.PAIR_BUCKET_OVERFLOW | ErrorCode.SAT_OVERFLOW) and cfg.pair_buckets is not None:
-            def needs():
-                per = [size_class_needs(cfg, params, s, p, p) for s, p in zip(ends(), end_pairs())]
-                return tuple(tuple(map(max, zip(*[c[k] for c in per]))) for k in (0, 1))
-            cfg = grown_size_classes(cfg, bits, needs) or cfg
-            grew = True
+        def needs():     # the size classes' (pair, sat) capacities: the largest any device needs
+            per = [size_class_needs(cfg, params, s, p, p) for s, p in zip(ends(), end_pairs())]
+            return tuple(tuple(map(max, zip(*[c[k] for c in per]))) for k in (0, 1))
+
+        larger = grown_step_config(cfg, bits, needs)
+        grew = larger is not None
+        cfg = larger or cfg
         if bits & ErrorCode.SLOT_OVERFLOW:
             # a device's free slots ran out for fragments: more local slots
             C = capacity_bucket(max(2 * C, int(out["slots_needed"].max())), minimum=16, steps=2)

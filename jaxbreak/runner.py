@@ -511,15 +511,9 @@ def simulate(scene: Scene, state: ParticleState, n_steps: int, *, chunk_steps: i
             cfg = dataclasses.replace(cfg, wall_capacity=_grown_capacity(cfg.wall_capacity,
                                                                          auto_wall_capacity(new_state)))
             grew = True
-        for bit, field in ((ErrorCode.RIM_OVERFLOW, "rim_capacity"), (ErrorCode.MESH_SAT_OVERFLOW, "mesh_sat_capacity")):
-            if (new_bits & bit) and getattr(cfg, field) is not None:
-                # more pairs needed an exact SAT fallback (a free rim, a patch boundary)
-                # than its list held: twice as long
-                cfg = dataclasses.replace(cfg, **{field: 2 * getattr(cfg, field)})
-                grew = True
-        classes = grown_size_classes(cfg, new_bits, lambda: size_class_needs(cfg, params, new_state, new_pairs, new_pairs))
-        if classes is not None:
-            cfg, grew = classes, True
+        larger = grown_step_config(cfg, new_bits, lambda: size_class_needs(cfg, params, new_state, new_pairs, new_pairs))
+        if larger is not None:
+            cfg, grew = larger, True
         if pairs is not None and bool(overflowed(new_pairs)):
             # a larger neighbour list (from the chunk's start, sized for its end as well)
             pairs, end_list = reallocate_pairs(scene, params, state, new_pairs, start=pairs, end_state=new_state,
@@ -683,6 +677,18 @@ def _may_cut_lists(scene, state, rerun: bool, *, steps_left: int, chunk: int) ->
     if rerun or steps_left < _CUT_PAYBACK_CHUNKS * chunk:
         return False
     return not (scene.effects.breakage and int(np.max(np.asarray(state.breakage_events))) == 0)
+
+
+def grown_step_config(cfg, bits: int, needs: Callable):
+    """``cfg`` with every step-config list that overflowed in a chunk (error ``bits``) grown,
+    else None: the exact-SAT fallback lists (a free rim, a mesh patch boundary: twice as
+    long) and the polyhedron size classes (:func:`grown_size_classes`; ``needs()`` ->
+    their (pair, sat) capacities).  One rule for the runner and the domain decomposition."""
+    grew = None
+    for bit, field in ((ErrorCode.RIM_OVERFLOW, "rim_capacity"), (ErrorCode.MESH_SAT_OVERFLOW, "mesh_sat_capacity")):
+        if (bits & bit) and getattr(cfg, field) is not None:
+            grew = cfg = dataclasses.replace(cfg, **{field: 2 * getattr(cfg, field)})
+    return grown_size_classes(cfg, bits, needs) or grew
 
 
 def grown_size_classes(cfg, bits: int, needs: Callable):

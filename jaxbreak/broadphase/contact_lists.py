@@ -233,6 +233,33 @@ def _build_wall_list(params, pstate: PairState, position, radius, alive) -> Pair
     return dataclasses.replace(pstate, nbrs=dataclasses.replace(pstate.nbrs, error=error))
 
 
+def list_sizes(pstate: PairState) -> dict:
+    """The sizes of a pair state's lists, as :func:`allocate_pairs`' keywords (a size None:
+    the list is not in use): ``max_neighbors`` K, ``cell_capacity`` (a tuple a grid level, None
+    for a dense list), ``active_capacity``, ``candidate_capacity``, ``wall_capacity``,
+    ``mesh_capacity``."""
+    cfg = pstate.nbrs.config
+    return {"max_neighbors": cfg.max_neighbors,
+            "cell_capacity": cfg.cell_capacities if cfg.method == "cell" else None,
+            "active_capacity": None if pstate.active_slots is None else pstate.active_slots.shape[0],
+            "candidate_capacity": pstate.candidates.shape[0],
+            "wall_capacity": None if pstate.wall_slots is None else pstate.wall_slots.shape[0],
+            "mesh_capacity": None if pstate.mesh_slots is None else pstate.mesh_slots.shape[0]}
+
+
+def larger_sizes(a: dict, b: dict) -> dict:
+    """Size by size the larger of two :func:`list_sizes` (a size None in one: the other's;
+    cell capacities of grids with different levels: ``a``'s)."""
+    def larger(x, y):
+        if x is None or y is None:
+            return x if y is None else y
+        if isinstance(x, tuple):
+            return tuple(max(u, v) for u, v in zip(x, y)) if len(x) == len(y) else x
+        return max(x, y)
+
+    return {key: larger(a.get(key), b.get(key)) for key in [*a, *(k for k in b if k not in a)]}
+
+
 def reallocate_pairs(scene, params, state, old: PairState, start: PairState | None = None,
                      end_state=None, *, with_end_list: bool = False):
     """After an overflow: twice the capacity that overflowed (neighbour list and cells, the
@@ -279,18 +306,12 @@ def reallocate_pairs(scene, params, state, old: PairState, start: PairState | No
                                active_capacity="auto" if active is not None else None,
                                wall_capacity="auto" if wall is not None else None,
                                mesh_capacity="auto" if mesh is not None else None, separation_cache=False)
-        k = max(k, ahead.nbrs.config.max_neighbors)
-        if cells is not None and ahead.nbrs.config.method == "cell" and \
-                len(ahead.nbrs.config.cell_capacities) == len(cells):
-            cells = tuple(max(a, b) for a, b in zip(cells, ahead.nbrs.config.cell_capacities))
-        if active is not None:
-            active = max(active, ahead.active_slots.shape[0])
-        if candidates is not None:
-            candidates = max(candidates, ahead.candidates.shape[0])
-        if wall is not None:
-            wall = max(wall, ahead.wall_slots.shape[0])
-        if mesh is not None:
-            mesh = max(mesh, ahead.mesh_slots.shape[0])
+        # raised to the end state's sizes, those in use only (a dense list keeps no cells,
+        # an every-entry evaluation no candidate list)
+        mine = {"max_neighbors": k, "cell_capacity": cells, "active_capacity": active,
+                "candidate_capacity": candidates, "wall_capacity": wall, "mesh_capacity": mesh}
+        raised = larger_sizes(mine, list_sizes(ahead))
+        k, cells, active, candidates, wall, mesh = (None if mine[key] is None else raised[key] for key in mine)
     # a dense list that grew into a cell list (more slots): no cell capacity to grow, so the
     # start state's own measurement, raised to the end state's (fragments the start lacks:
     # an 8-particle charge re-ran its burst chunk once more for its fine cells otherwise)
