@@ -60,8 +60,11 @@ _BULK = {
                             0.28, 0.20, _SHATTER_STUDY),
     "balanced": AccuracyPreset({"dt_scale": 1.0, "resolution": 8, "dtype": "float32", "exact_polyhedra": False},
                                0.094, 0.31, _SHATTER_STUDY),
-    # fine keeps the face-normal SAT: the exact SAT (~0.5 ms a pair) costs hours for a breaking
-    # charge, so a preset with it could not run its own scene (it stays an explicit option)
+    # fine keeps the face-normal SAT (benchmarks/bench_accuracy_pairs.py, 2026-12-25): on
+    # particle-on-particle impacts at 5-25 m/s its peak forces are within -1.6..+0.8 % of the
+    # exact SAT's (90 % of orientations), the expected PSD within 0.0024 (95 % upper), at
+    # 0.003 of the exact SAT's time; a breaking charge with the exact SAT did not finish
+    # (it stays an explicit option, --exact-polyhedra)
     "fine": AccuracyPreset({"dt_scale": 0.5, "resolution": 12, "dtype": "float64", "exact_polyhedra": False},
                            0.0, 1.0, "the reference"),
 }
