@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from jaxbreak.core.errors import ErrorCode
-from jaxbreak.runner import grown_size_classes, _may_cut_lists
+from jaxbreak.broadphase.contact_lists import larger_sizes
+from jaxbreak.runner import grown_size_classes, grown_step_config, _may_cut_lists
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,3 +77,39 @@ def test_lists_are_cut_only_with_chunks_left_to_pay_the_compile_back():
     assert _may_cut_lists(scene, state, rerun=False, steps_left=k * 867, chunk=867)
     assert not _may_cut_lists(scene, state, rerun=False, steps_left=k * 867 - 1, chunk=867)
     assert not _may_cut_lists(scene, state, rerun=False, steps_left=0, chunk=867)   # the last chunk
+
+
+@dataclasses.dataclass(frozen=True)
+class _FullCfg:    # the StepConfig fields grown_step_config reads and replaces
+    pair_capacity: tuple | None
+    sat_capacity: tuple | None
+    rim_capacity: int | None
+    mesh_sat_capacity: int | None
+
+
+def test_step_config_growth_doubles_the_fallback_lists_and_grows_the_classes_in_one_rule():
+    cfg = _FullCfg((8, 8), (4, 4), 16, 32)
+    rim = grown_step_config(cfg, int(ErrorCode.RIM_OVERFLOW), _needs((9, 9), (9, 9), []))
+    assert (rim.rim_capacity, rim.mesh_sat_capacity, rim.pair_capacity) == (32, 32, (8, 8))
+    every = grown_step_config(cfg, int(ErrorCode.RIM_OVERFLOW | ErrorCode.MESH_SAT_OVERFLOW
+                                       | ErrorCode.PAIR_BUCKET_OVERFLOW), _needs((8, 40), (4, 30), []))
+    assert (every.rim_capacity, every.mesh_sat_capacity) == (32, 64)
+    assert every.pair_capacity == (8, 40) and every.sat_capacity == (4, 30)
+    # nothing that could grow: None (a caller must not re-run a chunk that would overflow again)
+    assert grown_step_config(cfg, int(ErrorCode.SLOT_OVERFLOW), _needs((9, 9), (9, 9), [])) is None
+    off = _FullCfg(None, None, None, None)
+    bits = int(ErrorCode.RIM_OVERFLOW | ErrorCode.MESH_SAT_OVERFLOW | ErrorCode.PAIR_BUCKET_OVERFLOW)
+    assert grown_step_config(off, bits, _needs((9,), (9,), [])) is None
+
+
+def test_list_sizes_are_raised_size_by_size():
+    a = {"max_neighbors": 16, "cell_capacity": (8, 4), "active_capacity": None, "wall_capacity": 64}
+    b = {"max_neighbors": 12, "cell_capacity": (6, 9), "active_capacity": 128, "wall_capacity": None,
+         "mesh_capacity": 8}
+    up = larger_sizes(a, b)
+    assert up == {"max_neighbors": 16, "cell_capacity": (8, 9), "active_capacity": 128, "wall_capacity": 64,
+                  "mesh_capacity": 8}
+    assert list(up) == ["max_neighbors", "cell_capacity", "active_capacity", "wall_capacity", "mesh_capacity"]
+    # a grid of other levels cannot be compared cell by cell: the first one's kept
+    assert larger_sizes({"cell_capacity": (8,)}, {"cell_capacity": (6, 9)}) == {"cell_capacity": (8,)}
+    assert larger_sizes({}, b) == b
