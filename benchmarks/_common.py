@@ -2,10 +2,13 @@
 description, and writing a named section of docs/benchmarks.md atomically."""
 from __future__ import annotations
 
+import json
 import os
 import platform
 import re
 import statistics
+import subprocess
+import sys
 import time
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
@@ -56,3 +59,31 @@ def write_section(name: str, body: str) -> None:
     with open(tmp, "w") as fh:
         fh.write(text)
     os.replace(tmp, DOC)
+
+
+def load_runs(path: str) -> list:
+    """The records of a resumable study's runs file ([] if there is none yet)."""
+    if not os.path.exists(path):
+        return []
+    with open(path) as fh:
+        return json.load(fh)
+
+
+def save_runs(path: str, runs: list) -> None:
+    """Write a runs file atomically (a study stopped mid-write keeps the last whole file)."""
+    tmp = path + ".tmp"
+    with open(tmp, "w") as fh:
+        json.dump(runs, fh, indent=1)
+    os.replace(tmp, path)
+
+
+def run_missing(script: str, runs: str, labels, seeds) -> None:
+    """Run ``script --runs RUNS --one ROW SEED`` in a process of its own for every (row,
+    seed) the runs file lacks, seed by seed (the rows of a seed close in time); each child
+    appends its record, so a stopped study resumes where it stopped."""
+    for seed in seeds:
+        for i, label in enumerate(labels):
+            if (label, seed) in {(r["label"], r["seed"]) for r in load_runs(runs)}:
+                continue
+            subprocess.run([sys.executable, os.path.abspath(script), "--runs", runs, "--one", str(i), str(seed)],
+                           check=True)

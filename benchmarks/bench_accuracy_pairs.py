@@ -30,7 +30,7 @@ import sys
 
 import numpy as np
 
-from _common import machine, write_section
+from _common import load_runs, machine, run_missing, save_runs, write_section
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 DOCS = os.path.join(HERE, "..", "docs")
@@ -194,20 +194,6 @@ def force_rows(velocities=VELOCITIES, n_orientations=ORIENTATIONS):
     return out
 
 
-def load_runs(path):
-    if not os.path.exists(path):
-        return []
-    with open(path) as fh:
-        return json.load(fh)
-
-
-def save_runs(path, runs):
-    tmp = path + ".tmp"
-    with open(tmp, "w") as fh:
-        json.dump(runs, fh, indent=1)
-    os.replace(tmp, path)
-
-
 def write_outputs(result):
     from jaxbreak.io.results import write_json
 
@@ -284,14 +270,7 @@ def main(argv=None):
         return 0
     result = {"machine": machine(), "force": force_rows(n_orientations=args.orientations)}
     if args.breakage_seeds:
-        import subprocess
-
-        for seed in range(args.breakage_seeds):
-            for i, (label, _, _) in enumerate(ROWS):
-                if (label, seed) in {(r["label"], r["seed"]) for r in load_runs(args.runs)}:
-                    continue
-                subprocess.run([sys.executable, os.path.abspath(__file__), "--runs", args.runs,
-                                "--one", str(i), str(seed)], check=True)
+        run_missing(__file__, args.runs, [r[0] for r in ROWS], range(args.breakage_seeds))
     result["breakage_runs"] = load_runs(args.runs)
     write_outputs(result)
 

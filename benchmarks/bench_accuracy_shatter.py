@@ -36,7 +36,7 @@ import sys
 
 import numpy as np
 
-from _common import machine, write_section
+from _common import load_runs, machine, run_missing, save_runs, write_section
 from bench_accuracy_study import DOCS, _row_table, paired, plot
 
 PARTICLES, DURATION = 8, 0.01
@@ -73,20 +73,6 @@ def run_one(label, kw, seed):
     keys = ("dt_s", "steps", "run_s", "compile_s", "host_s", "compiles", "n_breakage_events", "n_final",
             "neighbor_skin_m", "resolution", "dtype", "exact_polyhedra", "mass_initial_kg", "mass_final_kg")
     return {"label": label, "seed": seed, **{k: out[k] for k in keys}, "psd": out["psd"]}
-
-
-def load_runs(path):
-    if not os.path.exists(path):
-        return []
-    with open(path) as fh:
-        return json.load(fh)
-
-
-def save_runs(path, runs):
-    tmp = path + ".tmp"
-    with open(tmp, "w") as fh:
-        json.dump(runs, fh, indent=1)
-    os.replace(tmp, path)
 
 
 def summarise(runs, rows):
@@ -185,14 +171,7 @@ def main(argv=None):
                                               "n_breakage_events")}), flush=True)
         return 0
     if not args.from_runs:
-        import subprocess
-
-        for seed in range(args.seeds):
-            for i, (label, _, _) in enumerate(rows):
-                if (label, seed) in {(r["label"], r["seed"]) for r in load_runs(args.runs)}:
-                    continue
-                subprocess.run([sys.executable, os.path.abspath(__file__), "--runs", args.runs,
-                                "--one", str(i), str(seed)], check=True)
+        run_missing(__file__, args.runs, [r[0] for r in rows], range(args.seeds))
     write_outputs(summarise(load_runs(args.runs), rows))
 
 
